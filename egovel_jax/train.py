@@ -70,6 +70,19 @@ class TrainConfig:
         lambda1: weight of the variance regulariser in the loss (`nn.loss`).
         regulariser_eps: eps on Sigma's diagonal in the regulariser.
         grad_clip_norm: clip the global gradient norm to this (None: no clipping).
+        augment_range_phase: multiply each training frame's range bins by independent random
+            phases `exp(j phi_r)`, phi_r ~ U[0, 2 pi). The label is exactly invariant to it: the
+            absolute phase of a range bin depends on its scatterers' ranges to a fraction of a
+            wavelength, while the velocity is in the phase *progressions* over chirps and channels
+            inside each bin, which the rotation keeps. It stops the network from memorising the
+            phase pattern of the few training scenes. Drawn on the device from the step's key.
+        mean_warmup_epochs: for this many first epochs the mean head is fitted by squared error
+            and the covariance head by the NLL of the *detached* mean,
+            `|v - mu|^2 + NLL(sg(mu), L)`; afterwards the paper's NLL trains both. Why: with
+            the NLL from the start, Sigma grows to absorb the early residuals and scales the mean's
+            gradient by Sigma^-1, so the mean stalls at the target average (observed on the
+            simulated set); the warm-up lets the mean learn first while Sigma follows the real
+            errors. Early stopping does not stop a run inside the warm-up.
     """
 
     batch_size: int = 128
@@ -80,8 +93,14 @@ class TrainConfig:
     lambda1: float = 1e-5
     regulariser_eps: float = 1e-6
     grad_clip_norm: float | None = None
+    augment_range_phase: bool = False
+    mean_warmup_epochs: int = 0
 
     def __post_init__(self):
+        if int(self.mean_warmup_epochs) < 0:
+            raise ValueError(
+                f"TrainConfig.mean_warmup_epochs must be >= 0, got {self.mean_warmup_epochs}"
+            )
         for f in ("batch_size", "epochs", "patience"):
             if int(getattr(self, f)) < 1:
                 raise ValueError(f"TrainConfig.{f} must be >= 1, got {getattr(self, f)}")
@@ -140,11 +159,21 @@ CONFIGS: dict[str, RunConfig] = {
     "paper": RunConfig("paper", PAPER, TrainConfig(batch_size=128, learning_rate=1e-2)),
     # Smaller batches give more steps per epoch on a small simulated set. The paper's lr 1e-2
     # diverged there (validation MAE grew to 6-12 m/s within 5 epochs while Sigma inflated);
-    # 1e-3 with the gradient norm clipped at 1 trains stably.
+    # 1e-3 with the gradient norm clipped at 1 trains stably. 720 training frames from 16 short
+    # runs are memorised within a few epochs, hence the label-preserving phase augmentation;
+    # the mean warm-up keeps the NLL's Sigma from stalling the mean (see TrainConfig).
     "cpu": RunConfig(
         "cpu",
         CPU,
-        TrainConfig(batch_size=32, learning_rate=1e-3, epochs=30, patience=5, grad_clip_norm=1.0),
+        TrainConfig(
+            batch_size=32,
+            learning_rate=1e-3,
+            epochs=20,
+            patience=5,
+            grad_clip_norm=1.0,
+            augment_range_phase=True,
+            mean_warmup_epochs=4,
+        ),
         CubeConfig.cpu(),
     ),
 }
@@ -369,6 +398,8 @@ class StepConfig(NamedTuple):
     lambda1: float
     regulariser_eps: float
     grad_clip_norm: float | None
+    augment_range_phase: bool = False
+    mean_warmup: bool = False  # this step uses the warm-up loss (TrainConfig.mean_warmup_epochs)
 
     @classmethod
     def of(cls, config: TrainConfig | StepConfig) -> StepConfig:
@@ -379,7 +410,18 @@ class StepConfig(NamedTuple):
             float(config.lambda1),
             float(config.regulariser_eps),
             None if config.grad_clip_norm is None else float(config.grad_clip_norm),
+            bool(config.augment_range_phase),
         )
+
+
+def random_range_phase(key: jax.Array, cube: jax.Array) -> jax.Array:
+    """`cube[b, r] * exp(j phi_br)` with phi ~ U[0, 2 pi) per frame and range bin.
+
+    See `TrainConfig.augment_range_phase` for why the velocity label is invariant to it.
+    """
+    phi = jax.random.uniform(key, cube.shape[:2], jnp.float32, 0.0, 2.0 * jnp.pi)
+    rotation = jax.lax.complex(jnp.cos(phi), jnp.sin(phi)).astype(cube.dtype)
+    return cube * rotation[:, :, None, None]
 
 
 def make_optimizer(config: TrainConfig | StepConfig) -> optax.GradientTransformation:
@@ -407,9 +449,18 @@ def init_train_state(graphdef: nnx.GraphDef, params, batch_stats, config: TrainC
 def _loss_and_stats(graphdef, config: StepConfig, params, batch_stats, cube, velocity, weight, key):
     model = nnx.merge(graphdef, params, batch_stats)
     mean, chol = model(cube, train=True, sample_weight=weight, dropout_key=key)
-    per_frame = gaussian_nll(
-        mean, chol, velocity, lambda1=config.lambda1, eps=config.regulariser_eps
-    )
+    if config.mean_warmup:
+        per_frame = jnp.sum(jnp.square(velocity - mean), axis=-1) + gaussian_nll(
+            jax.lax.stop_gradient(mean),
+            chol,
+            velocity,
+            lambda1=config.lambda1,
+            eps=config.regulariser_eps,
+        )
+    else:
+        per_frame = gaussian_nll(
+            mean, chol, velocity, lambda1=config.lambda1, eps=config.regulariser_eps
+        )
     new_stats = nnx.to_pure_dict(nnx.state(model, nnx.BatchStat))
     return weighted_mean(per_frame, weight), new_stats
 
@@ -428,6 +479,9 @@ def train_step_fn(
     """
     rng, key = jax.random.split(jax.random.wrap_key_data(state.rng, impl=DROPOUT_PRNG_IMPL))
     rng = jax.random.key_data(rng)
+    if config.augment_range_phase:
+        key, augment_key = jax.random.split(key)
+        cube = random_range_phase(augment_key, cube)
 
     def loss_fn(params):
         return _loss_and_stats(
@@ -938,12 +992,13 @@ def train(
                 disable=not progress,
                 leave=False,
             )
+            epoch_step_config = step_config._replace(mean_warmup=epoch <= tc.mean_warmup_epochs)
             for batch in source.batches(
                 "train", tc.batch_size, shuffle=True, seed=seed, epoch=epoch
             ):
                 cube, velocity, weight, n = pad_batch(batch, tc.batch_size)
                 state, step_metrics = train_step(
-                    graphdef, step_config, state, *shard_batch(mesh, cube, velocity, weight)
+                    graphdef, epoch_step_config, state, *shard_batch(mesh, cube, velocity, weight)
                 )
                 losses.append(step_metrics["loss"])
                 counts.append(n)
@@ -974,6 +1029,8 @@ def train(
             stopping, improved = update_early_stopping(
                 stopping, epoch, val.loss, patience=tc.patience, min_delta=tc.min_delta
             )
+            if epoch <= tc.mean_warmup_epochs:
+                stopping = stopping._replace(stopped=False)
             epoch_done = epoch
             record = {
                 "epoch": epoch,

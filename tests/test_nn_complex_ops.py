@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.test_util import check_grads
 
 from egovel_jax.nn import complex_ops as cops
 from egovel_jax.nn.layers import ComplexBatchNorm
@@ -127,6 +128,37 @@ def test_safe_abs_value_and_finite_gradient_at_zero():
         jnp.zeros(3)
     )
     assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_log_compress_matches_numpy_keeps_phase_and_has_finite_gradients(rng, x64):
+    floor, scale = 1e-2, 0.5
+    z = crandn(rng, (200,), np.complex128) * np.logspace(-6, 1, 200)
+    z[:3] = 0.0  # exact zeros: zero-padded frames
+    want = scale * np.log1p(np.abs(z) / floor) * np.exp(1j * np.angle(z))
+    got = np.asarray(cops.log_compress(jnp.asarray(z), floor, scale))
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    nonzero = np.abs(z) > 0
+    np.testing.assert_allclose(np.angle(got[nonzero]), np.angle(z[nonzero]), atol=1e-9)
+    # A global phase rotation commutes with the compression (a real gain per cell).
+    rot = np.exp(0.7j)
+    np.testing.assert_allclose(
+        np.asarray(cops.log_compress(jnp.asarray(rot * z), floor, scale)), rot * got, atol=1e-12
+    )
+
+    def loss(re, im):
+        return jnp.sum(jnp.abs(cops.log_compress(jax.lax.complex(re, im), floor, scale)) ** 2)
+
+    re, im = jnp.asarray(z.real), jnp.asarray(z.imag)
+    g_re, g_im = jax.grad(loss, argnums=(0, 1))(re, im)
+    assert np.all(np.isfinite(np.asarray(g_re))) and np.all(np.isfinite(np.asarray(g_im)))
+    # Away from zero the gradient is the analytic one: d/dm (s log1p(m/f))^2 along z/|z|.
+    m = np.abs(z[nonzero])
+    dm = 2 * scale**2 * np.log1p(m / floor) / (floor + m)
+    np.testing.assert_allclose(np.asarray(g_re)[nonzero], dm * z.real[nonzero] / m, rtol=1e-6)
+    check_grads(
+        lambda r, i: cops.log_compress(jax.lax.complex(r, i), floor, scale).real,
+        (re[100:110], im[100:110]), order=1, modes=("rev",), eps=1e-7,
+    )  # fmt: skip
 
 
 # --- complex batch norm ---------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """Training (DESIGN 6): data source, padded steps, overfitting, resume, early stopping, predict."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -11,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from egovel_jax import train as T
 from egovel_jax.dataset import Batch
@@ -129,6 +131,7 @@ def test_small_model_overfits_a_handful_of_frames(source):
     _, mean0, _ = T.eval_step(graphdef, STEP, state.params, state.batch_stats, cube, velocity)
     target = np.asarray(velocity)
     initial_mae = np.abs(np.asarray(mean0) - target).mean()
+    mean_predictor_mae = np.abs(target - target.mean(axis=0)).mean()
     losses = []
     for _ in range(300):
         state, metrics = T.train_step(graphdef, STEP, state, cube, velocity, weight)
@@ -137,10 +140,62 @@ def test_small_model_overfits_a_handful_of_frames(source):
     assert np.all(np.isfinite(losses)) and int(state.step) == 300
     # Gaussian NLL from the broad initial Sigma to a tight fit: the loss falls by several nats
     # (train mode, with dropout) and in eval mode (running batch statistics) the mean error
-    # falls by an order of magnitude.
+    # falls to a fraction of the initial one and of a predictor of the batch mean (the heads
+    # start near their biases, so the initial error is already about the mean predictor's).
     assert np.mean(losses[-10:]) < losses[0] - 4.0, (losses[0], losses[-10:])
     assert float(np.mean(per)) < losses[0] - 4.0
-    assert np.abs(np.asarray(mean) - target).mean() < 0.1 * initial_mae
+    final_mae = np.abs(np.asarray(mean) - target).mean()
+    assert final_mae < 0.25 * min(initial_mae, mean_predictor_mae), (final_mae, initial_mae)
+
+
+def test_range_phase_augmentation_keeps_what_the_label_depends_on(source):
+    cube = jnp.asarray(next(source.batches("train", 8, shuffle=False, seed=0, epoch=0)).cube)
+    key = jax.random.key(3)
+    rotated = np.asarray(T.random_range_phase(key, cube))
+    original = np.asarray(cube)
+    # Magnitudes, and the phase differences between the cells of one range bin (the Doppler
+    # and channel progressions), are untouched; each (frame, range bin) gets its own rotation.
+    np.testing.assert_allclose(np.abs(rotated), np.abs(original), rtol=1e-5, atol=1e-6)
+    ratio = rotated / np.where(original == 0, 1, original)
+    per_bin = ratio.reshape(ratio.shape[0], ratio.shape[1], -1)
+    np.testing.assert_allclose(per_bin, np.broadcast_to(per_bin[..., :1], per_bin.shape), atol=1e-4)
+    phases = np.angle(per_bin[..., 0])
+    assert np.unique(np.round(phases, 4)).size == phases.size
+    np.testing.assert_array_equal(rotated, np.asarray(T.random_range_phase(key, cube)))
+
+
+def test_mean_warmup_loss_fits_the_mean_by_squared_error_and_sigma_by_nll(source):
+    model = dataclasses.replace(TINY_MODEL, dropout_rate=0.0).with_input_shape(CUBE)
+    graphdef, params, stats = T.create_model(model, 0)
+    batch = next(source.batches("train", 8, shuffle=False, seed=0, epoch=0))
+    cube, velocity = jnp.asarray(batch.cube), jnp.asarray(batch.velocity)
+    weight = jnp.ones((8,), jnp.float32)
+    warm, plain = STEP._replace(mean_warmup=True), STEP._replace(mean_warmup=False)
+
+    def loss(config, p):
+        return T._loss_and_stats(graphdef, config, p, stats, cube, velocity, weight, None)[0]
+
+    mean, _ = nnx.merge(graphdef, params, stats)(cube, train=True, sample_weight=weight)
+    mse = float(jnp.mean(jnp.sum(jnp.square(velocity - mean), axis=-1)))
+    np.testing.assert_allclose(
+        float(loss(warm, params)), float(loss(plain, params)) + mse, rtol=1e-5
+    )
+    g_warm = jax.grad(lambda p: loss(warm, p))(params)
+    g_plain = jax.grad(lambda p: loss(plain, p))(params)
+
+    def g_mse(p):
+        m, _ = nnx.merge(graphdef, p, stats)(cube, train=True, sample_weight=weight)
+        return jnp.mean(jnp.sum(jnp.square(velocity - m), axis=-1))
+
+    g_sq = jax.grad(g_mse)(params)
+    # The mean head learns from the squared error alone; the covariance head from the NLL.
+    np.testing.assert_allclose(
+        g_warm["mean_linear"]["w"], g_sq["mean_linear"]["w"], rtol=1e-4, atol=1e-7
+    )
+    np.testing.assert_allclose(
+        g_warm["cov_linear"]["w"], g_plain["cov_linear"]["w"], rtol=1e-4, atol=1e-7
+    )
+    assert not np.allclose(g_plain["mean_linear"]["w"], g_sq["mean_linear"]["w"], rtol=1e-2)
 
 
 # --- the training loop ----------------------------------------------------------------------

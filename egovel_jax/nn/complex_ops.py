@@ -44,6 +44,31 @@ def safe_abs(z: jax.Array, eps: float = 1e-8) -> jax.Array:
     return jnp.sqrt(jnp.square(z.real) + jnp.square(z.imag) + eps)
 
 
+def log_compress(z: jax.Array, floor: float, scale: float = 1.0) -> jax.Array:
+    """Magnitude compression that keeps the phase: `z -> scale * log(1 + |z| / floor) * z / |z|`.
+
+    The radar cube spans ~60 dB: a few strong reflectors sit next to clutter and the noise floor
+    that carry most of the velocity information (the static world's Doppler-angle curve). On a
+    linear input the first convolution, and the magnitudes the heads read, are dominated by the
+    strong cells; the compression makes every cell over the noise floor count. It is a real,
+    positive gain per cell, so the map is equivariant to a global phase rotation and keeps each
+    cell's phase (the angle and TDM information) exactly. Below `floor` it is ~linear
+    (`z * scale / floor`); the small-|z| branch avoids the 0/0 of `log1p(|z|/f) / |z|` and its NaN
+    gradient at exact zeros (zero-padded frames).
+
+    Args:
+        z: complex array.
+        floor: the magnitude where compression begins (about the noise level of the input).
+        scale: output scale.
+    """
+    m2 = jnp.square(z.real) + jnp.square(z.imag)
+    tiny = (1e-6 * floor) ** 2
+    big = m2 > tiny
+    m = jnp.sqrt(jnp.where(big, m2, jnp.ones_like(m2)))
+    gain = jnp.where(big, jnp.log1p(m / floor) / m, jnp.full_like(m2, 1.0 / floor))
+    return z * (scale * gain).astype(z.dtype)
+
+
 def crelu(z: jax.Array) -> jax.Array:
     """CReLU (Trabelsi et al. 2018): `ReLU(re z) + j ReLU(im z)`."""
     return to_complex(jax.nn.relu(z.real), jax.nn.relu(z.imag))

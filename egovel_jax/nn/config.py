@@ -24,6 +24,8 @@ from typing import Any
 
 from .complex_ops import PADDING_MODES
 
+INPUT_COMPRESSIONS = ("log", "none")
+
 
 def _tuple2(name: str, value: Any) -> tuple[int, int]:
     if not (isinstance(value, (tuple, list)) and len(value) == 2):
@@ -55,6 +57,18 @@ class ModelConfig:
             antenna gain) are not neighbours in the scene; zero padding is also the cheaper
             (it is fused into the convolution).
         cov_diag_eps, cov_offdiag_bound: Cholesky head floor and off-diagonal bound (`head`).
+        input_compression: "log" (default) compresses each input cell's magnitude and keeps its
+            phase (`complex_ops.log_compress`) before the first CRB; "none" feeds the min-max
+            normalised cube as the paper does. Why the default differs from the paper: on the
+            linear cube the network fits the few strong reflectors of each training frame and
+            does not generalise (see the README's training notes); the compression is a fixed,
+            phase-preserving gain per cell, so the architecture is otherwise unchanged.
+        compression_floor, compression_scale: `log_compress`'s floor (in normalised input units;
+            the cube is scaled to a peak of 1 per range bin, its median cell is ~0.01) and scale.
+        head_init_scale: the heads' linear layers start with weights of std
+            `head_init_scale / sqrt(fan_in)`, so the first predictions stay near the biases
+            (the flattened magnitudes they read are all positive, and a unit-variance start puts
+            the first outputs far outside the [0, 1] target range).
         mean_bias_init: initial bias of Linear_mu (targets are min-max normalised to [0, 1]).
         cov_diag_bias_init: initial raw diagonal, softplus(-1) + eps ~ 0.31, about the standard
             deviation of a uniform target on [0, 1].
@@ -79,6 +93,10 @@ class ModelConfig:
     padding: tuple[str, str] = ("circular", "zero")
     cov_diag_eps: float = 1e-3
     cov_offdiag_bound: float = 5.0
+    input_compression: str = "log"
+    compression_floor: float = 1e-2
+    compression_scale: float = 0.5
+    head_init_scale: float = 0.1
     mean_bias_init: float = 0.5
     cov_diag_bias_init: float = -1.0
 
@@ -116,6 +134,20 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.padding entries must be 'circular' or 'zero' (of {PADDING_MODES}), "
                 f"got {self.padding!r}"
+            )
+        if self.input_compression not in INPUT_COMPRESSIONS:
+            raise ValueError(
+                f"ModelConfig.input_compression must be one of {INPUT_COMPRESSIONS}, got "
+                f"{self.input_compression!r}"
+            )
+        if not (self.compression_floor > 0 and self.compression_scale > 0):
+            raise ValueError(
+                f"ModelConfig.compression_floor and compression_scale must be > 0, got "
+                f"{self.compression_floor}, {self.compression_scale}"
+            )
+        if not self.head_init_scale >= 0:
+            raise ValueError(
+                f"ModelConfig.head_init_scale must be >= 0, got {self.head_init_scale}"
             )
         if self.cov_diag_eps <= 0 or self.cov_offdiag_bound <= 0:
             raise ValueError("ModelConfig.cov_diag_eps and cov_offdiag_bound must be > 0")

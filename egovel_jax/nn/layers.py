@@ -211,7 +211,7 @@ class ComplexResidualBlock(nnx.Module):
 
 
 class Linear(nnx.Module):
-    """Real dense layer `y = x W + b`, LeCun-normal W and a constant bias."""
+    """Real dense layer `y = x W + b`, LeCun-normal W (times `init_scale`), a constant bias."""
 
     def __init__(
         self,
@@ -219,10 +219,12 @@ class Linear(nnx.Module):
         out_features: int,
         *,
         bias_init: float | jax.Array = 0.0,
+        init_scale: float = 1.0,
         init: ParamInit,
         param_dtype=jnp.float32,
     ):
-        self.w = nnx.Param(init.normal((in_features, out_features), in_features**-0.5, param_dtype))
+        std = init_scale * in_features**-0.5
+        self.w = nnx.Param(init.normal((in_features, out_features), std, param_dtype))
         bias = jnp.broadcast_to(jnp.asarray(bias_init, param_dtype), (out_features,))
         self.b = nnx.Param(jnp.array(bias))
 

@@ -74,9 +74,10 @@ class CVRDCNet(nnx.Module):
             config.extractor_channels, config.head_channels, (1, 1), **head_conv
         )
         n = config.head_features
-        self.mean_linear = Linear(n, 3, bias_init=config.mean_bias_init, **kw)
+        head = dict(init_scale=config.head_init_scale, **kw)
+        self.mean_linear = Linear(n, 3, bias_init=config.mean_bias_init, **head)
         cov_bias = jnp.array([config.cov_diag_bias_init] * 3 + [0.0] * 3, dtype=param_dtype)
-        self.cov_linear = Linear(n, RAW_COVARIANCE_SIZE, bias_init=cov_bias, **kw)
+        self.cov_linear = Linear(n, RAW_COVARIANCE_SIZE, bias_init=cov_bias, **head)
 
     def check_input(self, cube: jax.Array) -> None:
         expected = self.config.input_shape
@@ -94,6 +95,10 @@ class CVRDCNet(nnx.Module):
     ) -> jax.Array:
         """Feature extractor output, complex (batch, D, A, extractor_channels)."""
         self.check_input(cube)
+        if self.config.input_compression == "log":
+            cube = cops.log_compress(
+                cube, self.config.compression_floor, self.config.compression_scale
+            )
         x = jnp.transpose(cube, (0, 2, 3, 1))  # range bins become the channel axis
         for i in range(self.config.num_blocks):
             x = getattr(self, f"block{i}")(x, train=train, sample_weight=sample_weight)
