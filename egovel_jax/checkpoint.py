@@ -8,19 +8,39 @@ A run directory holds everything needed to resume training or to predict:
         model     {"params", "batch_stats"} (pure dicts of arrays)
         train     {"opt_state", "rng", "step"}
         progress  JSON: epoch, early-stopping state, metric history
+    RUN/checkpoint_checksums/<epoch>.json  size and SHA-256 of every file of that step
+    RUN/checkpoint_previous/<epoch>/       the step that was latest before the last save
+    RUN/checkpoint_damaged/                steps found damaged, moved aside (kept for inspection)
     RUN/metrics.jsonl, RUN/learning_curve.png (written by `egovel_jax.train`)
 
 Only the latest step and the step with the lowest validation loss are kept (orbax
 `preservation_policy`: any of LatestN(1), BestN(1)). Saves are synchronous so that a step on
 disk is complete before the training loop moves on (a kill leaves at worst an orbax temporary
 directory, which is ignored and cleaned up).
+
+Faults (DESIGN 11):
+- an output folder that cannot be created or written, or a disk with less than
+  `MIN_FREE_BYTES` free, raises `OutputDirError` when the run's metadata is first written and
+  when a writable `RunCheckpoints` is opened, i.e. before training starts; a save that would
+  not fit on the disk is refused before orbax writes anything;
+- a damaged step (a file whose size or SHA-256 differs from the one recorded at save time, or
+  one orbax cannot read) is never restored silently. `restore("latest")` then falls back, with
+  a warning, to the newest intact step: the other kept step, or the snapshot of the step that
+  was latest before the last save (hard links, so it costs no space while orbax keeps it too).
+  A writable store moves the damaged steps to `checkpoint_damaged/` so that training can save
+  those epochs again. `restore("best")` or an explicit step raises `DamagedCheckpointError`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import math
 import os
+import shutil
+import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -32,11 +52,18 @@ from orbax.checkpoint.checkpoint_managers import preservation_policy as preserva
 
 from .dataset import NormStats
 
+log = logging.getLogger(__name__)
+
 CONFIG_FILE = "config.json"
 NORM_FILE = "norm_stats.json"
 STEPS_DIR = "checkpoints"
+CHECKSUMS_DIR = "checkpoint_checksums"
+PREVIOUS_DIR = "checkpoint_previous"
+DAMAGED_DIR = "checkpoint_damaged"
 ITEMS = ("model", "train", "progress")
 BEST_METRIC = "val_loss"
+#: Free space an output folder must have before a run starts writing into it.
+MIN_FREE_BYTES = 64 << 20
 
 
 class CheckpointError(ValueError):
@@ -45,6 +72,53 @@ class CheckpointError(ValueError):
 
 class ConfigMismatchError(CheckpointError):
     """A checkpoint written by a different configuration than the one requested."""
+
+
+class DamagedCheckpointError(CheckpointError):
+    """A checkpoint step whose files differ from what was saved, or that orbax cannot read."""
+
+
+class OutputDirError(CheckpointError):
+    """An output folder that cannot be created or written, or whose disk is (nearly) full."""
+
+
+def _mib(n: float) -> str:
+    return f"{n / 2**20:.1f} MiB"
+
+
+def check_output_dir(path: str | Path, min_free_bytes: int = MIN_FREE_BYTES) -> Path:
+    """Create `path` if needed and check that a file can be written there and the disk has
+    `min_free_bytes` free; raise `OutputDirError` naming the folder otherwise.
+
+    A write test rather than `os.access`: permission bits do not stop root, and a read-only
+    mount or a quota refuses writes whatever the bits say.
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputDirError(
+            f"{path}: cannot create the output folder ({e.strerror or e}); choose another one"
+        ) from None
+    try:
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test-")
+        try:
+            os.write(fd, b"x")
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as e:
+        raise OutputDirError(
+            f"{path}: the output folder is not writable ({e.strerror or e}); choose another one"
+        ) from None
+    free = shutil.disk_usage(path).free
+    if free < min_free_bytes:
+        raise OutputDirError(
+            f"{path}: only {_mib(free)} free on its disk, expected at least "
+            f"{_mib(min_free_bytes)} for the run's checkpoints; free some space or choose "
+            "another output folder"
+        )
+    return path
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -95,9 +169,13 @@ def norm_equal(a: NormStats, b: NormStats) -> bool:
 
 
 def save_run_metadata(run_dir: str | Path, config: dict[str, Any], norm: NormStats) -> None:
-    """Write `config.json` and `norm_stats.json` into the run directory (atomically)."""
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    """Write `config.json` and `norm_stats.json` into the run directory (atomically).
+
+    Raises:
+        OutputDirError: the folder cannot be created or written, or its disk is full
+            (`check_output_dir`), before anything is written.
+    """
+    run_dir = check_output_dir(run_dir)
     _atomic_write_text(
         run_dir / CONFIG_FILE, json.dumps(config, indent=2, sort_keys=True, default=_json_default)
     )
@@ -168,45 +246,139 @@ def _finite_metric(metrics: dict[str, Any]) -> float:
     return v if math.isfinite(v) else math.inf
 
 
+def _tree_bytes(*trees: Any) -> int:
+    return sum(int(getattr(x, "nbytes", 0)) for t in trees for x in jax.tree_util.tree_leaves(t))
+
+
+def _file_digests(step_dir: Path) -> dict[str, list]:
+    """{relative path: [size, sha256 hex]} of every file under an orbax step directory."""
+    out = {}
+    for f in sorted(step_dir.rglob("*")):
+        if f.is_file():
+            h = hashlib.sha256()
+            with open(f, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            out[str(f.relative_to(step_dir))] = [f.stat().st_size, h.hexdigest()]
+    return out
+
+
+def _link_tree(src: Path, dst: Path) -> None:
+    """Copy a directory tree as hard links (no extra space), or as plain copies where the
+    filesystem has no hard links."""
+
+    def link(a, b):
+        try:
+            os.link(a, b)
+        except OSError:
+            shutil.copy2(a, b)
+
+    shutil.copytree(src, dst, copy_function=link)
+
+
+def _manager(path: Path, *, read_only: bool) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=preservation.AnyPreservationPolicy(
+            [
+                preservation.LatestN(n=1),
+                # BestN keeps the last n after an ascending sort; reverse=True so the
+                # lowest validation loss is the one kept.
+                preservation.BestN(get_metric_fn=_finite_metric, reverse=True, n=1),
+            ]
+        ),
+        best_fn=_finite_metric,
+        best_mode="min",
+        enable_async_checkpointing=False,
+        save_interval_steps=0 if read_only else 1,
+        create=not read_only,
+        read_only=read_only,
+        cleanup_tmp_directories=not read_only,
+    )
+    return ocp.CheckpointManager(
+        path.absolute(),
+        options=options,
+        item_handlers={
+            "model": ocp.StandardCheckpointHandler(),
+            "train": ocp.StandardCheckpointHandler(),
+            "progress": ocp.JsonCheckpointHandler(),
+        },
+    )
+
+
 class RunCheckpoints:
     """The orbax step directory of one run: save, find latest/best, restore.
 
     Args:
         run_dir: the run directory; steps live in `run_dir/checkpoints`.
         read_only: open an existing run without creating or deleting anything.
+        min_free_bytes: a writable store first checks (`check_output_dir`) that the run
+            directory can be written and that its disk has this much space free.
+
+    Raises:
+        OutputDirError: (writable store) the run directory is not writable or its disk full.
+        FileNotFoundError: (read-only) there is no checkpoint directory.
     """
 
-    def __init__(self, run_dir: str | Path, *, read_only: bool = False):
+    def __init__(
+        self,
+        run_dir: str | Path,
+        *,
+        read_only: bool = False,
+        min_free_bytes: int = MIN_FREE_BYTES,
+    ):
         self.run_dir = Path(run_dir)
+        self.read_only = read_only
         path = self.run_dir / STEPS_DIR
         if read_only and not path.is_dir():
             raise FileNotFoundError(f"{path}: no checkpoints (directory not found)")
-        options = ocp.CheckpointManagerOptions(
-            preservation_policy=preservation.AnyPreservationPolicy(
-                [
-                    preservation.LatestN(n=1),
-                    # BestN keeps the last n after an ascending sort; reverse=True so the
-                    # lowest validation loss is the one kept.
-                    preservation.BestN(get_metric_fn=_finite_metric, reverse=True, n=1),
-                ]
-            ),
-            best_fn=_finite_metric,
-            best_mode="min",
-            enable_async_checkpointing=False,
-            save_interval_steps=0 if read_only else 1,
-            create=not read_only,
-            read_only=read_only,
-            cleanup_tmp_directories=not read_only,
-        )
-        self._manager = ocp.CheckpointManager(
-            path.absolute(),
-            options=options,
-            item_handlers={
-                "model": ocp.StandardCheckpointHandler(),
-                "train": ocp.StandardCheckpointHandler(),
-                "progress": ocp.JsonCheckpointHandler(),
-            },
-        )
+        if not read_only:
+            check_output_dir(self.run_dir, min_free_bytes)
+            for stale in self.run_dir.glob(f"{PREVIOUS_DIR}.*-*"):  # a kill mid-snapshot
+                shutil.rmtree(stale, ignore_errors=True)
+        self._writer = jax.process_index() == 0
+        self._shadow: Path | None = None
+        # Steps found damaged while opening (orbax reads every step's metadata at start-up and
+        # fails on one it cannot parse); `restore("latest")` reports its fallback from them.
+        self._damaged_at_open: dict[int, DamagedCheckpointError] = {}
+        try:
+            self._manager = _manager(path, read_only=read_only)
+        except Exception as e:  # orbax raises what its JSON/tensorstore layers raise
+            self._open_without_damaged_steps(path, e)
+
+    def _open_without_damaged_steps(self, path: Path, error: Exception) -> None:
+        damaged = {}
+        for c in sorted(path.iterdir()):
+            if not (c.is_dir() and c.name.isdigit()):
+                continue
+            try:
+                self.verify(int(c.name))
+                json.loads((c / "_CHECKPOINT_METADATA").read_text())
+            except (DamagedCheckpointError, OSError, ValueError) as e:
+                damaged[int(c.name)] = (
+                    e
+                    if isinstance(e, DamagedCheckpointError)
+                    else DamagedCheckpointError(f"{c}: unreadable step metadata ({e})")
+                )
+        if not damaged:
+            raise CheckpointError(
+                f"{path}: orbax cannot open the checkpoints ({type(error).__name__}: {error})"
+            ) from error
+        for step, e in damaged.items():
+            log.warning("checkpoint step %d is damaged: %s", step, e)
+        self._damaged_at_open = damaged
+        if self.read_only:  # open a view of the intact steps (symbolic links), change nothing
+            self._shadow = Path(tempfile.mkdtemp(prefix="egovel-checkpoints-"))
+            for c in path.iterdir():
+                if c.is_dir() and c.name.isdigit() and int(c.name) not in damaged:
+                    os.symlink(c.absolute(), self._shadow / c.name)
+            self._manager = _manager(self._shadow, read_only=True)
+            return
+        self._set_aside(sorted(damaged), min(damaged))
+        prev = self.previous_step()
+        intact = [int(c.name) for c in path.iterdir() if c.is_dir() and c.name.isdigit()]
+        if prev is not None and prev not in intact and prev > max(intact, default=-1):
+            self._restore_snapshot(prev)  # so that `latest_step()` sees it (train() asks)
+        self._manager = _manager(path, read_only=False)
 
     def __enter__(self) -> RunCheckpoints:
         return self
@@ -216,6 +388,9 @@ class RunCheckpoints:
 
     def close(self) -> None:
         self._manager.close()
+        if self._shadow is not None:
+            shutil.rmtree(self._shadow, ignore_errors=True)
+            self._shadow = None
 
     def all_steps(self) -> list[int]:
         return list(self._manager.all_steps())
@@ -226,6 +401,24 @@ class RunCheckpoints:
     def best_step(self) -> int | None:
         return self._manager.best_step()
 
+    # -- paths ------------------------------------------------------------------------------
+    def _step_dir(self, step: int, previous: bool = False) -> Path:
+        return self.run_dir / (PREVIOUS_DIR if previous else STEPS_DIR) / str(step)
+
+    def _checksum_file(self, step: int, previous: bool = False) -> Path:
+        if previous:
+            return self.run_dir / PREVIOUS_DIR / f"{step}.sha256.json"
+        return self.run_dir / CHECKSUMS_DIR / f"{step}.json"
+
+    def previous_step(self) -> int | None:
+        """The step held in the `checkpoint_previous/` snapshot, if any."""
+        d = self.run_dir / PREVIOUS_DIR
+        if not d.is_dir():
+            return None
+        steps = [int(c.name) for c in d.iterdir() if c.is_dir() and c.name.isdigit()]
+        return max(steps) if steps else None
+
+    # -- saving -----------------------------------------------------------------------------
     def save(
         self,
         step: int,
@@ -235,8 +428,28 @@ class RunCheckpoints:
         progress: dict[str, Any],
         val_loss: float,
     ) -> None:
-        """Write one step (blocking); older steps that are neither latest nor best are deleted."""
+        """Write one step (blocking); older steps that are neither latest nor best are deleted.
+
+        Before orbax writes, the step that is latest now is snapshot (hard links) into
+        `checkpoint_previous/`, so that a damaged new step can fall back to it; after the write,
+        the sizes and SHA-256 of the new step's files are recorded.
+
+        Raises:
+            OutputDirError: the disk has not room for the step (about the size of the arrays);
+                nothing is written and the previous checkpoints are intact.
+        """
         progress = json.loads(json.dumps(progress, default=_json_default))
+        need = int(1.5 * _tree_bytes(model, train)) + MIN_FREE_BYTES // 4
+        free = shutil.disk_usage(self.run_dir).free
+        if free < need:
+            raise OutputDirError(
+                f"{self.run_dir}: only {_mib(free)} free on its disk, about {_mib(need)} needed "
+                f"to save checkpoint {step}; the last complete checkpoint is step "
+                f"{self.latest_step()} (free some space and resume)"
+            )
+        prev = self.latest_step()
+        if self._writer and prev is not None and prev != self.previous_step():
+            self._snapshot(prev)
         self._manager.save(
             int(step),
             args=ocp.args.Composite(
@@ -248,12 +461,49 @@ class RunCheckpoints:
             force=True,
         )
         self._manager.wait_until_finished()
+        if self._writer:
+            self._record_checksums(int(step))
 
+    def _record_checksums(self, step: int) -> None:
+        d = self.run_dir / CHECKSUMS_DIR
+        d.mkdir(exist_ok=True)
+        _atomic_write_text(
+            self._checksum_file(step), json.dumps(_file_digests(self._step_dir(step)))
+        )
+        kept = {str(s) for s in self.all_steps()}
+        for f in d.glob("*.json"):
+            if f.stem not in kept:
+                f.unlink(missing_ok=True)
+
+    def _snapshot(self, step: int) -> None:
+        """Replace `checkpoint_previous/` by hard links to step `step` (and its checksums)."""
+        final = self.run_dir / PREVIOUS_DIR
+        tmp = self.run_dir / f"{PREVIOUS_DIR}.tmp-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        _link_tree(self._step_dir(step), tmp / str(step))
+        sums = self._checksum_file(step)
+        if sums.is_file():
+            shutil.copy2(sums, tmp / f"{step}.sha256.json")
+        old = self.run_dir / f"{PREVIOUS_DIR}.old-{os.getpid()}"
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+
+    # -- restoring --------------------------------------------------------------------------
     def resolve_step(self, which: int | str) -> int:
         """An explicit step, or "latest" / "best"; CheckpointError if there is none."""
         if isinstance(which, str):
             if which not in ("latest", "best"):
                 raise CheckpointError(f"which must be 'latest', 'best' or a step, got {which!r}")
+            if which == "best" and self._damaged_at_open:
+                bad = sorted(self._damaged_at_open)
+                raise DamagedCheckpointError(
+                    f"{self.run_dir / STEPS_DIR}: step(s) {bad} are damaged, so the best step "
+                    f"cannot be told ({self._damaged_at_open[bad[-1]]}); restore 'latest' (the "
+                    "newest intact step) or an explicit step"
+                )
             step = self.latest_step() if which == "latest" else self.best_step()
             if step is None:
                 raise CheckpointError(f"{self.run_dir / STEPS_DIR}: holds no checkpoint")
@@ -264,11 +514,46 @@ class RunCheckpoints:
             )
         return int(which)
 
-    def _check_shapes(self, step: int, item: str, target: Any) -> None:
+    def verify(self, step: int, *, previous: bool = False) -> None:
+        """Compare a step's files with the sizes and SHA-256 recorded when it was saved.
+
+        Raises:
+            DamagedCheckpointError: naming the first file that is missing or differs. A step
+                saved without a record (an older run) passes; orbax's own checks remain.
+        """
+        sums = self._checksum_file(step, previous)
+        if not sums.is_file():
+            return
+        where = self._step_dir(step, previous)
+        try:
+            recorded = json.loads(sums.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise DamagedCheckpointError(f"{sums}: unreadable checksum record ({e})") from None
+        have = _file_digests(where) if where.is_dir() else {}
+        for rel, (size, digest) in recorded.items():
+            if rel not in have:
+                raise DamagedCheckpointError(f"{where / rel}: missing (saved with {size} bytes)")
+            if have[rel][0] != size:
+                raise DamagedCheckpointError(
+                    f"{where / rel}: {have[rel][0]} bytes, saved with {size} (truncated or "
+                    "overwritten)"
+                )
+            if have[rel][1] != digest:
+                raise DamagedCheckpointError(
+                    f"{where / rel}: content differs from what was saved (SHA-256 mismatch)"
+                )
+
+    def _check_shapes(self, manager, step: int, item: str, target: Any, where: Path) -> None:
         """Compare the stored tree's keys and array shapes with the target's before restoring
         (orbax would fail deep inside its async machinery, or not at all for a dtype change)."""
-        stored = self._manager.item_metadata(step)[item]
-        where = self.run_dir / STEPS_DIR / str(step) / item
+        try:
+            stored = manager.item_metadata(step)[item]
+        except Exception as e:  # orbax/tensorstore raise bare Exceptions for unreadable files
+            raise DamagedCheckpointError(
+                f"{where / item}: metadata unreadable ({type(e).__name__}: {e})"
+            ) from None
+        if stored is None:
+            raise DamagedCheckpointError(f"{where / item}: metadata missing")
 
         def name(entry) -> str:  # orbax stores NamedTuple fields as dict keys
             for attr in ("key", "name", "idx"):
@@ -293,9 +578,40 @@ class RunCheckpoints:
                 f"\n  ... and {len(problems) - 8} more" if len(problems) > 8 else ""
             )
             raise CheckpointError(
-                f"{where}: does not match the model being restored into (a checkpoint of "
+                f"{where / item}: does not match the model being restored into (a checkpoint of "
                 f"another architecture or config?); (shape, dtype) differences:\n{shown}"
             )
+
+    def _restore_step(
+        self, step: int, previous: bool, model_target: Any, train_target: Any | None
+    ) -> dict[str, Any]:
+        where = self._step_dir(step, previous)
+        self.verify(step, previous=previous)
+        manager = _manager(where.parent, read_only=True) if previous else self._manager
+        try:
+            self._check_shapes(manager, step, "model", model_target, where)
+            if train_target is not None:
+                self._check_shapes(manager, step, "train", train_target, where)
+            items = {
+                "model": ocp.args.StandardRestore(model_target),
+                "progress": ocp.args.JsonRestore(),
+            }
+            if train_target is not None:
+                items["train"] = ocp.args.StandardRestore(train_target)
+            try:
+                restored = manager.restore(step, args=ocp.args.Composite(**items))
+            except Exception as e:  # shapes matched, so an unreadable step is a damaged one
+                raise DamagedCheckpointError(
+                    f"{where}: orbax cannot read it ({type(e).__name__}: "
+                    f"{str(e).splitlines()[0] if str(e) else ''})"
+                ) from None
+        finally:
+            if previous:
+                manager.close()
+        out = {"step": step, "model": restored["model"], "progress": restored["progress"]}
+        if train_target is not None:
+            out["train"] = restored["train"]
+        return out
 
     def restore(
         self,
@@ -308,26 +624,74 @@ class RunCheckpoints:
 
         Returns a dict with "step", "model", "progress" and, if `train_target` is given, "train".
         A structure or shape mismatch (a checkpoint from another architecture) is re-raised as
-        CheckpointError naming the step directory.
+        CheckpointError naming the step directory. Every step is verified first (`verify`).
+        For "latest", a damaged step is skipped with a warning and the newest intact step
+        restored instead (see the module docstring); a writable store moves the damaged steps
+        to `checkpoint_damaged/`.
+
+        Raises:
+            DamagedCheckpointError: the requested step (or, for "latest", every step) is damaged.
         """
-        step = self.resolve_step(which)
-        self._check_shapes(step, "model", model_target)
-        if train_target is not None:
-            self._check_shapes(step, "train", train_target)
-        items = {
-            "model": ocp.args.StandardRestore(model_target),
-            "progress": ocp.args.JsonRestore(),
-        }
-        if train_target is not None:
-            items["train"] = ocp.args.StandardRestore(train_target)
-        try:
-            restored = self._manager.restore(step, args=ocp.args.Composite(**items))
-        except (ValueError, KeyError, TypeError) as e:
-            raise CheckpointError(
-                f"{self.run_dir / STEPS_DIR / str(step)}: does not match the model being "
-                f"restored into (different architecture or config?): {e}"
-            ) from e
-        out = {"step": step, "model": restored["model"], "progress": restored["progress"]}
-        if train_target is not None:
-            out["train"] = restored["train"]
-        return out
+        if which != "latest":
+            return self._restore_step(self.resolve_step(which), False, model_target, train_target)
+        candidates = [(s, False) for s in sorted(self.all_steps(), reverse=True)]
+        prev = self.previous_step()
+        if prev is not None:
+            candidates.append((prev, True))
+            candidates.sort(key=lambda c: (-c[0], c[1]))  # newest first, orbax's copy first
+        if not candidates:
+            raise CheckpointError(f"{self.run_dir / STEPS_DIR}: holds no checkpoint")
+        damaged: list[tuple[int, bool, DamagedCheckpointError]] = [
+            (s, False, e)
+            for s, e in sorted(self._damaged_at_open.items(), reverse=True)
+            if s > candidates[0][0]
+        ]
+        for step, previous in candidates:
+            try:
+                out = self._restore_step(step, previous, model_target, train_target)
+            except DamagedCheckpointError as e:
+                damaged.append((step, previous, e))
+                log.warning("checkpoint step %d is damaged: %s", step, e)
+                continue
+            if damaged:
+                log.warning(
+                    "%s: restored step %d instead of the damaged latest step %d%s",
+                    self.run_dir / STEPS_DIR,
+                    step,
+                    damaged[0][0],
+                    " (from the snapshot in checkpoint_previous/)" if previous else "",
+                )
+                if not self.read_only and self._writer:
+                    self._set_aside([s for s, prev_copy, _ in damaged if not prev_copy], step)
+                    if previous and step not in self.all_steps():
+                        self._restore_snapshot(step)
+                    self._manager.reload()
+            return out
+        raise DamagedCheckpointError(
+            f"{self.run_dir / STEPS_DIR}: every checkpoint is damaged ("
+            + "; ".join(str(e) for _, _, e in damaged)
+            + "); start a new run in another folder"
+        )
+
+    def _restore_snapshot(self, step: int) -> None:
+        """Put the `checkpoint_previous/` copy of `step` back among orbax's steps."""
+        _link_tree(self._step_dir(step, True), self._step_dir(step))
+        sums = self._checksum_file(step, True)
+        if sums.is_file():
+            (self.run_dir / CHECKSUMS_DIR).mkdir(exist_ok=True)
+            shutil.copy2(sums, self._checksum_file(step))
+
+    def _set_aside(self, steps: list[int], restored: int) -> None:
+        """Move damaged steps (at or after the restored one) out of orbax's directory."""
+        dest = self.run_dir / DAMAGED_DIR
+        for s in steps:
+            if s < restored:
+                continue
+            src = self._step_dir(s)
+            if not src.is_dir():
+                continue
+            dest.mkdir(exist_ok=True)
+            target = dest / f"{s}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+            os.replace(src, target)
+            self._checksum_file(s).unlink(missing_ok=True)
+            log.warning("moved the damaged step %d to %s", s, target)

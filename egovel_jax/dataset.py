@@ -16,6 +16,8 @@ import json
 import logging
 import os
 import queue
+import re
+import shutil
 import tempfile
 import threading
 from collections.abc import Iterator, Mapping
@@ -160,8 +162,11 @@ def build_dataset(
     (DESIGN 5: from the poses and base_to_cascade for real data; the simulator's exact velocity
     for simulated data unless `target="poses"`), the stamp and the sequence id. Normalisation
     statistics are computed on the training split only, for each of `cube_configs`. The file is
-    written under a temporary name and renamed when complete, so an interrupted build leaves
-    nothing that `open_dataset` accepts.
+    written under a temporary name (`.<name>.<pid>.<random>.tmp`, flagged incomplete until the
+    last write) and renamed when complete, so an interrupted build leaves nothing that
+    `open_dataset` accepts; an exception removes the temporary file, and the next build removes
+    one that a killed build left. Before writing, every ADC file used is checked for its size
+    and the disk for room (`DatasetError` if the raw frames cannot fit).
 
     Args:
         out_path: the .h5 file to write.
@@ -203,7 +208,6 @@ def build_dataset(
     frame_shape = coloradar.adc_frame_shape(calib)
     if not cube_configs:
         raise ValueError("cube_configs: expected at least one CubeConfig")
-    cube_fns = [make_cube_fn(calib, c) for c in cube_configs]
 
     if target not in TARGETS:
         raise ValueError(f"target: expected one of {TARGETS}, found {target!r}")
@@ -216,8 +220,17 @@ def build_dataset(
             rows.append((split, seq_id, int(i), float(seq.radar_timestamps[i]), v[i]))
     n = len(rows)
 
+    for seq_id, (_, seq) in enumerate(entries):
+        _check_frame_files(seq, [r[2] for r in rows if r[1] == seq_id])
+    cube_fns = [make_cube_fn(calib, c) for c in cube_configs]
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".tmp")
+    _remove_stale_partials(out_path)
+    _check_free_space(out_path, n * int(np.prod(frame_shape)) * 2, compression)
+    # The writer's pid in the name lets a later build tell a killed build's leftover from one
+    # that is still running.
+    fd, tmp_name = tempfile.mkstemp(
+        dir=out_path.parent, prefix=f".{out_path.name}.{os.getpid()}.", suffix=".tmp"
+    )
     os.close(fd)
     tmp = Path(tmp_name)
     stats = [_StatsAccumulator() for _ in cube_configs]
@@ -280,11 +293,82 @@ def build_dataset(
                 _write_stats(f.create_group(f"norm/{key}"), acc.result(out_path), cfg_text)
             f.attrs["default_norm"] = _config_key(cube_configs[0])[0]
             f.attrs["complete"] = True
+        _fsync(tmp)  # the rename must not reach the disk before the data it names
         os.replace(tmp, out_path)
+        _fsync(out_path.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return out_path
+
+
+def _check_frame_files(seq: coloradar.Sequence, indices: SequenceABC[int]) -> None:
+    """The ADC files `indices` of `seq` have the frame size, checked before anything is
+    written (the reader checks the first and last at open time, the others when read)."""
+    expected = int(np.prod(seq.frame_shape)) * 2
+    for i in indices:
+        path = seq.frame_files[i]
+        try:
+            size = path.stat().st_size
+        except FileNotFoundError:
+            raise coloradar.MissingFileError(path, f"ADC frame {i} of {seq.name}") from None
+        if size != expected:
+            raise coloradar.ColoradarFormatError(
+                path,
+                f"ADC frame of {size} bytes, expected {expected} (int16 I/Q, tx x rx x chirp x "
+                f"sample = {seq.frame_shape[:4]}); the dataset is not built",
+            )
+
+
+def _remove_stale_partials(out_path: Path) -> None:
+    """Delete temporary files that killed builds of `out_path` left (their writer is gone)."""
+    pattern = re.compile(rf"^\.{re.escape(out_path.name)}\.(\d+)\.[^.]+\.tmp$")
+    for p in out_path.parent.glob(f".{out_path.name}.*.tmp"):
+        m = pattern.match(p.name)
+        if m is None or _process_alive(int(m.group(1))):
+            continue
+        log.warning("%s: removing %s, left by an interrupted build", out_path, p.name)
+        p.unlink(missing_ok=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def _check_free_space(out_path: Path, raw_bytes: int, compression: str | None) -> None:
+    """Refuse a build that cannot fit: the raw frames uncompressed, or half of that with a
+    compressing filter (raw ADC noise compresses little); warn when it may not fit."""
+    free = shutil.disk_usage(out_path.parent).free
+    need = raw_bytes if compression is None else raw_bytes // 2
+    if free < need:
+        raise DatasetError(
+            f"{out_path}: {free / 1e9:.2f} GB free on its disk, the dataset needs about "
+            f"{need / 1e9:.2f} GB ({raw_bytes / 1e9:.2f} GB of raw frames, compression "
+            f"{compression}); free some space or choose another --out"
+        )
+    if free < raw_bytes:
+        log.warning(
+            "%s: %.2f GB free, the raw frames take %.2f GB before %s compression; the build may "
+            "run out of space (it then leaves nothing behind)",
+            out_path,
+            free / 1e9,
+            raw_bytes / 1e9,
+            compression,
+        )
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 TARGETS = ("auto", "poses", "truth")

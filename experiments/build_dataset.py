@@ -10,12 +10,13 @@ sequence names or paths instead. Names are looked up under `--root` when given, 
 from __future__ import annotations
 
 import argparse
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 from egovel_jax import dataset
 from egovel_jax.coloradar import canonical_name, layout
+
+from .common import run_reporting_errors, setup_logging
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,12 @@ def _locate(name: str, root: Path | None) -> str | Path:
 
 def run(cfg: BuildConfig) -> Path:
     if cfg.out.exists() and not cfg.force:
+        try:  # a damaged or foreign file must not pass for the dataset
+            dataset.open_dataset(cfg.out).close()
+        except (OSError, ValueError) as e:
+            raise dataset.DatasetError(
+                f"{cfg.out} exists but cannot be reused ({e}); rebuild it with --force"
+            ) from None
         print(f"{cfg.out} exists; reusing it (--force rebuilds)")
         return cfg.out
     splits = {s: [_locate(n, cfg.root) for n in getattr(cfg, s)] for s in dataset.SPLITS}
@@ -50,7 +57,7 @@ def run(cfg: BuildConfig) -> Path:
     return path
 
 
-def main(argv=None):
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--out", type=Path, default=BuildConfig.out)
     p.add_argument("--root", type=Path, default=None)
@@ -59,7 +66,7 @@ def main(argv=None):
     p.add_argument("--compression", choices=["lzf", "gzip", "none"], default="lzf")
     p.add_argument("--force", action="store_true")
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging()
     cfg = BuildConfig(
         out=a.out,
         root=a.root,
@@ -67,8 +74,8 @@ def main(argv=None):
         force=a.force,
         **{s: tuple(getattr(a, s)) for s in dataset.SPLITS if getattr(a, s)},
     )
-    run(cfg)
+    return run_reporting_errors(lambda: run(cfg))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

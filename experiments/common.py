@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -40,10 +41,25 @@ def ensure_sequence(name: str) -> None:
 
 
 def run_reporting_errors(fn: Callable[[], object]) -> int:
-    """Run `fn`; bad input (unknown name, missing file, bad value) is one line and exit code 2."""
+    """Run `fn`; bad input is one `error: ...` line on stderr and exit code 2 (DESIGN 11).
+
+    Bad input is what the package raises for it: an unknown sequence name, a missing or
+    unreadable file or folder (`OSError`: FileNotFoundError, PermissionError, h5py's errors, a
+    full disk), a malformed file or value (`ValueError`: the Coloradar format, dataset and
+    checkpoint errors derive from it). Their messages name the file and what was expected.
+    Ctrl-C ends with "interrupted" and exit code 130. Anything else is a bug and keeps its
+    traceback; so does everything when `EGOVEL_TRACEBACK=1` is set (for debugging).
+    """
     try:
         fn()
-    except (coloradar.UnknownSequenceError, FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        if os.environ.get("EGOVEL_TRACEBACK"):
+            raise
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (coloradar.UnknownSequenceError, OSError, ValueError) as e:
+        if os.environ.get("EGOVEL_TRACEBACK"):
+            raise
+        print(f"error: {e or type(e).__name__}", file=sys.stderr)
         return 2
     return 0

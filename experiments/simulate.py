@@ -21,7 +21,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -34,6 +33,8 @@ from egovel_jax.sim import (  # noqa: E402
     simulate_default_set,
     simulate_sequence,
 )
+
+from .common import run_reporting_errors  # noqa: E402
 
 
 def _summary(results, seconds: float) -> str:
@@ -91,14 +92,14 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = args.out if args.out is not None else sim_data_root()
     start = time.perf_counter()
-    try:
+
+    def simulate():
         results = _run(args, out)
-    except (OSError, ValueError, LookupError) as e:  # bad names, parameters, existing folders
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(_summary(results, time.perf_counter() - start))
-    print(f"source: sim (simulated Coloradar layout under {out})")
-    return 0
+        print(_summary(results, time.perf_counter() - start))
+        print(f"source: sim (simulated Coloradar layout under {out})")
+
+    # Bad names, parameters, existing or unwritable folders: one line and exit code 2.
+    return run_reporting_errors(simulate)
 
 
 def _run(args, out: Path):

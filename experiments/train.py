@@ -11,6 +11,8 @@ import dataclasses
 import logging
 from pathlib import Path
 
+from .common import run_reporting_errors
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainArgs:
@@ -40,10 +42,7 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
     return TrainArgs(a.config, a.data, a.out, a.resume, a.epochs, a.seed, a.progress)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every file it writes
+def run(args: TrainArgs) -> None:
     if not args.data.exists():
         raise FileNotFoundError(f"--data {args.data}: not found (build it with `make data`)")
 
@@ -68,7 +67,15 @@ def main(argv: list[str] | None = None) -> int:
         f"val loss {result.best_val_loss:.4f}"
         + (f", val MAE x/y/z {', '.join(f'{v:.3f}' for v in best['val_mae'])} m/s" if best else "")
     )
-    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every file it writes
+    # Bad input (a missing or damaged --data file, an unusable --out, a checkpoint of another
+    # config): one `error:` line and exit code 2 instead of a traceback.
+    return run_reporting_errors(lambda: run(args))
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import layout
 from .errors import ColoradarFormatError, MissingFileError
-from .textio import atomic_write_text, log, read_key_values
+from .textio import atomic_write_text, log, read_key_values, read_text
 from .types import (
     AntennaConfig,
     Calib,
@@ -53,30 +53,76 @@ def _number(path: Path, key: str, values: dict[str, list[str]], kind=float):
 # waveform_cfg.txt
 
 
+# Plausible SI ranges of an FMCW radar's waveform: anything outside is a unit error, refused
+# rather than turned into a silently wrong range or velocity axis.
+_WAVEFORM_RANGES = {
+    "adc_sample_frequency": (1e5, 1e9, "Hz"),
+    "start_frequency": (1e9, 3e11, "Hz"),
+    "frequency_slope": (1e11, 1e15, "Hz/s"),
+}
+
+
+def _convert(path: Path, fields: dict, key: str, scales: tuple[tuple[float, float, str], ...]):
+    """Rescale `fields[key]` by the first `(below, factor, unit)` with value < below; logged."""
+    for below, factor, unit in scales:
+        if 0 < fields[key] < below:
+            log.warning("%s: %s looks like %s; converted to SI", path, key, unit)
+            fields[key] *= factor
+            return
+
+
 def read_waveform(path: Path) -> Waveform:
-    """Parse `cascade/waveform_cfg.txt` (`key value` lines; times in s, or in us: detected)."""
+    """Parse `cascade/waveform_cfg.txt` (`key value` lines) into SI units.
+
+    Files in the units of TI's mmWave tools are detected from the magnitudes, converted and
+    logged: time fields in us (a chirp lasts tens of microseconds, so a value > 1 ms can only be
+    us; all three must then be in us), the slope in MHz/us, the start frequency in GHz and the
+    sampling rate in ksps or Msps. Values that fit no unit are refused.
+    """
     kv = read_key_values(path, "waveform key/value lines")
     fields = {k: _number(path, k, kv, int) for k in _WAVEFORM_INT}
     fields.update({k: _number(path, k, kv) for k in _WAVEFORM_FLOAT})
-    # A chirp lasts tens of microseconds: a time field > 1 ms can only be written in us.
-    if any(fields[k] > 1e-3 for k in _WAVEFORM_TIME):
+    in_us = [k for k in _WAVEFORM_TIME if fields[k] > 1e-3]
+    if in_us:
+        in_s = [k for k in _WAVEFORM_TIME if 0 < fields[k] <= 1e-3]
+        if in_s:
+            raise ColoradarFormatError(
+                path,
+                f"time fields in mixed units: {', '.join(f'{k} {fields[k]!r}' for k in in_us)} "
+                f"look like us, {', '.join(f'{k} {fields[k]!r}' for k in in_s)} like s "
+                "(expected all in s or all in us)",
+            )
         log.warning("%s: time fields look like microseconds; converted to seconds", path)
         for k in _WAVEFORM_TIME:
             fields[k] *= 1e-6
-    if fields["frequency_slope"] < 1e9:  # MHz/us (e.g. 79) rather than Hz/s (7.9e13)
-        log.warning("%s: frequency_slope looks like MHz/us; converted to Hz/s", path)
-        fields["frequency_slope"] *= 1e12
-    if fields["start_frequency"] < 1e6:  # GHz
-        log.warning("%s: start_frequency looks like GHz; converted to Hz", path)
-        fields["start_frequency"] *= 1e9
-    wf = Waveform(**fields)
+    _convert(path, fields, "frequency_slope", ((1e5, 1e12, "MHz/us"),))
+    _convert(path, fields, "start_frequency", ((1e3, 1e9, "GHz"),))
+    _convert(path, fields, "adc_sample_frequency", ((100.0, 1e6, "Msps"), (1e5, 1e3, "ksps")))
     for k in (*_WAVEFORM_INT, "adc_sample_frequency", "start_frequency", "frequency_slope"):
-        if getattr(wf, k) <= 0:
-            raise ColoradarFormatError(path, f"key {k!r}: expected > 0, found {getattr(wf, k)}")
+        if fields[k] <= 0:
+            raise ColoradarFormatError(path, f"key {k!r}: expected > 0, found {fields[k]}")
+    for k, (lo, hi, unit) in _WAVEFORM_RANGES.items():
+        if not lo <= fields[k] <= hi:
+            raise ColoradarFormatError(
+                path, f"key {k!r}: {fields[k]!r} fits no unit (expected {lo:g}..{hi:g} {unit})"
+            )
+    if any(fields[k] < 0 for k in _WAVEFORM_TIME):
+        raise ColoradarFormatError(path, f"time fields must be >= 0, found {fields}")
+    wf = Waveform(**fields)
     if wf.ramp_end_time <= wf.adc_start_time:
         raise ColoradarFormatError(
             path,
             f"ramp_end_time ({wf.ramp_end_time}) must exceed adc_start_time ({wf.adc_start_time})",
+        )
+    sampling_end = wf.adc_start_time + wf.num_adc_samples_per_chirp / wf.adc_sample_frequency
+    if sampling_end > wf.ramp_end_time * (1 + 1e-6):
+        log.warning(
+            "%s: sampling ends %.3g us after the ramp (adc_start_time + samples / fs = %.3g us > "
+            "ramp_end_time = %.3g us); the last samples are taken off the ramp",
+            path,
+            (sampling_end - wf.ramp_end_time) * 1e6,
+            sampling_end * 1e6,
+            wf.ramp_end_time * 1e6,
         )
     return wf
 
@@ -96,7 +142,17 @@ def read_antenna(path: Path) -> AntennaConfig:
     kv = read_key_values(path, "antenna configuration")
     num_rx = _number(path, "num_rx", kv, int)
     num_tx = _number(path, "num_tx", kv, int)
-    f_design = _number(path, "F_design", kv) * 1e9
+    f_design = _number(path, "F_design", kv)
+    if f_design > 1e6:  # written in Hz rather than the format's GHz
+        log.warning(
+            "%s: F_design %r looks like Hz (the format says GHz); read as Hz", path, f_design
+        )
+    else:
+        f_design *= 1e9
+    if not 1e9 <= f_design <= 3e11:
+        raise ColoradarFormatError(
+            path, f"F_design: {f_design / 1e9!r} GHz, expected a radar band (1..300 GHz)"
+        )
     positions = {}
     for kind, n in (("rx", num_rx), ("tx", num_tx)):
         pos = np.full((n, 2), np.iinfo(np.int64).min, dtype=np.int64)
@@ -110,6 +166,10 @@ def read_antenna(path: Path) -> AntennaConfig:
                 ) from None
             if not 0 <= idx < n:
                 raise ColoradarFormatError(path, f"{kind} index {idx} outside 0..{n - 1}")
+            if pos[idx, 0] != np.iinfo(np.int64).min:
+                raise ColoradarFormatError(
+                    path, f"'{kind} {idx}' given twice (expected one line per element)"
+                )
             pos[idx] = (az, el)
         missing = np.flatnonzero(pos[:, 0] == np.iinfo(np.int64).min)
         if missing.size:
@@ -138,10 +198,9 @@ def write_antenna(path: Path, ant: AntennaConfig) -> None:
 
 def read_phase_frequency(path: Path) -> PhaseFrequencyCalib:
     """Parse the JSON `cascade/phase_frequency_calib.txt` (index `rx + tx * numRx`)."""
-    if not path.is_file():
-        raise MissingFileError(path, "phase/frequency calibration JSON")
+    text = read_text(path, "phase/frequency calibration JSON")
     try:
-        doc = json.loads(path.read_text())["antennaCalib"]
+        doc = json.loads(text)["antennaCalib"]
         num_tx, num_rx = int(doc["numTx"]), int(doc["numRx"])
         freq = np.asarray(doc["frequencyCalibrationMatrix"], dtype=np.float64)
         phase = np.asarray(doc["phaseCalibrationMatrix"], dtype=np.float64)
@@ -155,11 +214,15 @@ def read_phase_frequency(path: Path) -> PhaseFrequencyCalib:
     n = num_tx * num_rx
     if freq.shape != (n,):
         raise ColoradarFormatError(
-            path, f"frequencyCalibrationMatrix: expected {n} values, found {freq.size}"
+            path,
+            f"frequencyCalibrationMatrix: expected {n} values, found {freq.size} (a flat list, "
+            f"index rx + tx * numRx; found shape {freq.shape})",
         )
     if phase.shape != (2 * n,):
         raise ColoradarFormatError(
-            path, f"phaseCalibrationMatrix: expected {2 * n} values (re, im), found {phase.size}"
+            path,
+            f"phaseCalibrationMatrix: expected {2 * n} values (re, im), found {phase.size} (a "
+            f"flat list; found shape {phase.shape})",
         )
     if not (np.all(np.isfinite(freq)) and np.all(np.isfinite(phase))):
         raise ColoradarFormatError(path, "non-finite calibration values")
@@ -265,9 +328,8 @@ def write_heatmap(path: Path, h: HeatmapConfig) -> None:
 
 def read_transform(path: Path) -> Transform:
     """Parse a `transforms/base_to_<sensor>.txt`: `tx ty tz` then `qx qy qz qw` (T_base_sensor)."""
-    if not path.is_file():
-        raise MissingFileError(path, "transform: line 1 'tx ty tz', line 2 'qx qy qz qw'")
-    lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    text = read_text(path, "transform: line 1 'tx ty tz', line 2 'qx qy qz qw'")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if len(lines) < 2:
         raise ColoradarFormatError(
             path, f"expected 2 lines ('tx ty tz', 'qx qy qz qw'), found {len(lines)}"

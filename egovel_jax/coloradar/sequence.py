@@ -1,12 +1,17 @@
 """Read and write one Coloradar sequence folder (DESIGN 3).
 
-`open_sequence` checks everything that is cheap to check up front (counts, sizes, monotonic
-stamps, finite IMU and pose rows) so that a damaged folder fails at open time with the file
-named, not deep inside training. ADC frames are memory-mapped one file at a time.
+`open_sequence` checks everything that is cheap to check up front (counts, the first and last
+frame's size, contiguous frame numbers, monotonic stamps in one unit, finite IMU and pose rows,
+radar stamps that overlap the IMU and the poses) so that a damaged folder fails at open time
+with the file named, not deep inside training; it logs what it accepts but a researcher should
+know (frames outside the IMU or pose span, implausible rates, IMU rows that look like g or
+deg/s). Every other frame's size is checked when it is read (and by `dataset.build_dataset`
+before it writes). ADC frames are memory-mapped one file at a time.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import shutil
@@ -24,6 +29,8 @@ from .textio import atomic_write_text, format_rows, format_timestamps, read_tabl
 from .types import Calib, GroundTruth, ImuData
 
 _FRAME_FILE = re.compile(r"^frame_(\d+)\.bin$")
+
+log = logging.getLogger("egovel_jax.coloradar")
 
 
 def adc_frame_shape(calib: Calib) -> tuple[int, int, int, int, int]:
@@ -70,7 +77,12 @@ class Sequence:
             raise IndexError(f"{self.name}: frame {i} outside 0..{self.num_frames - 1}")
         path = self.frame_files[i]
         expected = int(np.prod(self.frame_shape)) * 2
-        size = path.stat().st_size
+        try:
+            size = path.stat().st_size
+        except FileNotFoundError:
+            raise MissingFileError(
+                path, f"ADC frame {i} (it was there when the sequence was opened)"
+            ) from None
         if size != expected:
             raise ColoradarFormatError(
                 path,
@@ -100,6 +112,13 @@ def _frame_files(seq_dir: Path) -> tuple[Path, ...]:
     if not numbered:
         raise ColoradarFormatError(data_dir, "no frame_<N>.bin files")
     numbered.sort()
+    dup = [b for a, b in zip(numbered, numbered[1:], strict=False) if a[0] == b[0]]
+    if dup:
+        n = dup[0][0]
+        names = sorted(p.name for k, p in numbered if k == n)
+        raise ColoradarFormatError(
+            data_dir, f"frame number {n} given by several files: {', '.join(names)}"
+        )
     first = numbered[0][0]
     if first not in (0, 1):
         raise ColoradarFormatError(
@@ -177,7 +196,82 @@ def open_sequence(
             int(bad[0]) + 1,
         )
     gt = GroundTruth(gt_t, poses[:, :3], poses[:, 3:] / qn[:, None])
+    _check_streams(seq_dir, radar_t, imu, gt)
     return Sequence(resolved.name, seq_dir, resolved.source, radar_t, imu, gt, calib, frames)
+
+
+# Plausible stream rates (Hz): outside them the stamps are almost surely in another unit (e.g.
+# relative stamps in ms read as seconds), which no magnitude test on the first stamp can see.
+_RATES = {"radar": (0.5, 100.0), "IMU": (20.0, 5000.0), "ground truth": (0.5, 1000.0)}
+_GRAVITY = 9.81
+
+
+def _check_streams(seq_dir: Path, radar_t: np.ndarray, imu: ImuData, gt: GroundTruth) -> None:
+    """Cross-checks between the streams of one sequence (DESIGN 11).
+
+    Refused: radar stamps that overlap neither the IMU nor the ground truth (different clocks
+    or units). Logged: frames outside either span (the filter skips those outside the IMU,
+    the dataset drops those outside the poses), implausible rates, and IMU rows whose
+    magnitudes look like g or deg/s rather than m/s^2 and rad/s.
+    """
+    streams = {"radar": radar_t, "IMU": imu.timestamps, "ground truth": gt.timestamps}
+    files = {
+        "radar": layout.ADC_TIMESTAMPS,
+        "IMU": layout.IMU_TIMESTAMPS,
+        "ground truth": layout.GT_TIMESTAMPS,
+    }
+    for name, t in streams.items():
+        if t.size >= 2:
+            rate = 1.0 / float(np.median(np.diff(t)))
+            lo, hi = _RATES[name]
+            if not lo <= rate <= hi:
+                log.warning(
+                    "%s: %s rate %.4g Hz is implausible (expected %g..%g Hz); are the stamps in "
+                    "seconds?",
+                    seq_dir / files[name],
+                    name,
+                    rate,
+                    lo,
+                    hi,
+                )
+    for name in ("IMU", "ground truth"):
+        t = streams[name]
+        outside = (radar_t < t[0]) | (radar_t > t[-1])
+        span = f"[{float(t[0])!r}, {float(t[-1])!r}] s of {files[name]}"
+        if outside.all():
+            raise ColoradarFormatError(
+                seq_dir / layout.ADC_TIMESTAMPS,
+                f"no radar stamp ([{float(radar_t[0])!r}, {float(radar_t[-1])!r}] s) lies inside "
+                f"the {name} "
+                f"span {span}; the files are on different clocks or in different units",
+            )
+        if outside.any():
+            log.warning(
+                "%s: %d of %d radar frames lie outside the %s span %s",
+                seq_dir,
+                int(outside.sum()),
+                outside.size,
+                name,
+                span,
+            )
+    if imu.accel.shape[0]:
+        g = float(np.median(np.linalg.norm(imu.accel, axis=1)))
+        if 0.7 <= g <= 1.3:
+            log.warning(
+                "%s: median |accel| is %.3f: the accelerometer looks like it is in g, but the "
+                "format (and this reader) uses m/s^2 (%.2f at rest)",
+                seq_dir / layout.IMU_DATA,
+                g,
+                _GRAVITY,
+            )
+        w = float(np.max(np.abs(imu.gyro)))
+        if w > 35.0:  # 2000 deg/s, beyond the range of any MEMS gyro
+            log.warning(
+                "%s: |gyro| reaches %.1f: the gyro looks like it is in deg/s, but the format "
+                "(and this reader) uses rad/s",
+                seq_dir / layout.IMU_DATA,
+                w,
+            )
 
 
 def write_sequence(

@@ -29,9 +29,22 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-__all__ = ["StepSchedule", "FilterInputs", "make_filter_inputs", "stack_filter_inputs"]
+__all__ = [
+    "MAX_IMU_GAP",
+    "StepSchedule",
+    "FilterInputs",
+    "make_filter_inputs",
+    "stack_filter_inputs",
+]
 
 logger = logging.getLogger(__name__)
+
+#: Longest IMU gap (s) `make_filter_inputs` bridges by default. Across a gap the filter
+#: propagates with the IMU reading interpolated between the samples around it and its normal
+#: process noise, which knows nothing of the motion in the gap: on a walking-speed trajectory
+#: 0.5 s gaps cost nothing measurable, but after a 1 s gap the state is off by more than the
+#: radar gate admits, every later frame is gated, and the filter never recovers.
+MAX_IMU_GAP = 0.5
 
 
 class StepSchedule(NamedTuple):
@@ -195,6 +208,7 @@ def make_filter_inputs(
     *,
     imu_valid=None,
     steps_per_interval: int | None = None,
+    max_imu_gap: float = MAX_IMU_GAP,
     dtype=None,
 ) -> FilterInputs:
     """Validate the streams and build `FilterInputs` with its step schedule.
@@ -212,14 +226,23 @@ def make_filter_inputs(
             valid sample (zero-order hold; logged). The first sample must be valid.
         steps_per_interval: pad every interval to this many propagation steps (to give several
             sequences one shape); default: the smallest that fits.
+        max_imu_gap: longest gap between IMU stamps (s) to bridge (see `MAX_IMU_GAP`); a
+            longer one raises. Split the sequence at such a gap (one filter run per part,
+            re-initialised), or pass `numpy.inf` to bridge it at the risk of divergence.
         dtype: float dtype of the arrays (default: JAX's default float, float32 unless x64).
 
     Returns:
         FilterInputs. Radar frames outside [first, last] IMU stamp are marked invalid (logged).
 
+    Logged, not refused (DESIGN 11): invalid or non-finite IMU rows (held), IMU gaps longer
+    than 10x the median step up to `max_imu_gap` (propagated across), radar
+    frames outside the IMU span (invalid), non-finite radar velocities (skipped by the filter),
+    covariances that are not symmetric positive definite, and a radar interval much longer than
+    the median (every interval is padded to the longest, which multiplies the cost).
+
     Raises:
-        ValueError: wrong shapes, non-monotonic stamps, too few IMU samples, or a first IMU
-            sample that is not finite.
+        ValueError: wrong shapes, non-monotonic stamps, too few IMU samples, a first IMU
+            sample that is not finite, or an IMU gap longer than `max_imu_gap`.
     """
     dtype = _default_float() if dtype is None else jnp.dtype(dtype)
     t_imu = _as_float_array("imu_timestamps", imu_timestamps, (), None)
@@ -260,13 +283,24 @@ def make_filter_inputs(
         )
     median_dt = float(np.median(steps))
     gaps = steps > 10.0 * median_dt
+    longest = int(np.argmax(steps))
+    if steps[longest] > max_imu_gap:
+        raise ValueError(
+            f"imu_timestamps: a gap of {steps[longest]:.3f} s after t = {t_imu[longest]:.6f} s "
+            f"(sample {longest}), expected at most max_imu_gap = {max_imu_gap} s: the filter "
+            "cannot know the motion in it and would diverge; split the sequence at the gap "
+            "(one filter run per part) or pass max_imu_gap=numpy.inf to bridge it anyway"
+        )
     if np.any(gaps):
         logger.warning(
-            "IMU: %d gaps longer than 10x the median step (%.4f s), longest %.3f s; propagating "
-            "across them with the sample before the gap held",
+            "IMU: %d gaps longer than 10x the median step (%.4f s), longest %.3f s after "
+            "t = %.6f s (sample %d); propagating across them with the IMU reading interpolated "
+            "between the samples around each gap",
             int(np.sum(gaps)),
             median_dt,
-            float(steps.max()),
+            float(steps[longest]),
+            t_imu[longest],
+            longest,
         )
 
     t_radar = _as_float_array("radar_timestamps", radar_timestamps, (), None)
@@ -303,10 +337,22 @@ def make_filter_inputs(
         )
     valid_radar &= ~outside
     t_radar_in = np.clip(t_radar, t_imu[0], t_imu[-1])
+    _log_unusable_measurements(vel, cov, valid_radar, radar_covariance is not None)
 
     slot_idx, slot_w, slot_dt, imu_slot, r_idx, r_w = _build_schedule(
         t_imu, t_radar_in, steps_per_interval
     )
+    per_interval = (slot_dt > 0).sum(axis=1)
+    if per_interval.size > 2 and slot_dt.shape[1] > 4 * max(float(np.median(per_interval)), 1.0):
+        j = int(np.argmax(per_interval))
+        logger.warning(
+            "radar: the longest interval between frames (ending at frame %d) holds %d IMU steps, "
+            "%.0fx the median; every interval is padded to it, so the filter costs that much "
+            "more (split the sequence at long radar dropouts to avoid it)",
+            min(j, n - 1),
+            int(per_interval[j]),
+            slot_dt.shape[1] / max(float(np.median(per_interval)), 1.0),
+        )
     t0 = t_imu[0]
 
     def f(x):
@@ -330,6 +376,38 @@ def make_filter_inputs(
             radar_imu_weight=f(r_w),
         ),
     )
+
+
+def _log_unusable_measurements(
+    vel: np.ndarray, cov: np.ndarray, valid: np.ndarray, cov_given: bool
+) -> None:
+    """Log radar frames the filter will skip or should not trust (it masks them itself)."""
+    n = valid.size
+    bad_vel = valid & ~np.all(np.isfinite(vel), axis=1)
+    if np.any(bad_vel):
+        logger.warning(
+            "radar: %d of %d frames have a non-finite velocity (first: frame %d); skipped",
+            int(bad_vel.sum()),
+            n,
+            int(np.flatnonzero(bad_vel)[0]),
+        )
+    if not cov_given or n == 0:
+        return
+    finite = np.all(np.isfinite(cov), axis=(1, 2))
+    sym = np.where(finite[:, None, None], 0.5 * (cov + np.swapaxes(cov, 1, 2)), np.eye(3))
+    asym = finite & ~np.all(np.isclose(cov, np.swapaxes(cov, 1, 2), rtol=1e-6, atol=0.0), (1, 2))
+    pd = np.linalg.eigvalsh(sym)[:, 0] > 0
+    bad_cov = valid & (~finite | asym | ~pd)
+    if np.any(bad_cov):
+        logger.warning(
+            "radar: %d of %d frames have a covariance that is not finite, symmetric and positive "
+            "definite (first: frame %d); where the filter uses it, a non-finite one invalidates "
+            "the frame, otherwise its symmetric part is used and the frame is skipped only if "
+            "the innovation covariance S is not positive definite",
+            int(bad_cov.sum()),
+            n,
+            int(np.flatnonzero(bad_cov)[0]),
+        )
 
 
 def _pad_rows(x: np.ndarray, length: int, fill) -> np.ndarray:
