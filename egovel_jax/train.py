@@ -168,7 +168,7 @@ CONFIGS: dict[str, RunConfig] = {
         TrainConfig(
             batch_size=32,
             learning_rate=1e-3,
-            epochs=20,
+            epochs=16,
             patience=5,
             grad_clip_norm=1.0,
             augment_range_phase=True,
