@@ -57,9 +57,9 @@ demo: $(STAMP)
 	$(MAKE) train
 	$(MAKE) fuse
 
-# Targets below are filled by later issues; until then they fail loudly instead of pretending.
+# Benchmark suite (about 6-9 min on 2 cores): writes bench/results.json and BENCHMARKS.md.
 bench: $(STAMP)
-	@echo "make $@: not implemented yet (see the open issues)"; exit 2
+	$(PY) -m bench.run_all --out bench/results.json --report BENCHMARKS.md
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

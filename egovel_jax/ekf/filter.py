@@ -54,7 +54,8 @@ Measurement (a radar frame at its own stamp)
     Measurement covariance: R_k = (1 - alpha) R_fixed + alpha s Sigma_k, alpha =
     `network_cov_weight` (0: the paper's `ekf_vm`, 1: `ekf_vm_sigma`), s = `network_cov_scale`.
     Update: S = H P H^T + R_k, K = P H^T S^-1 (closed-form 3x3 Cholesky), dx = K y, Joseph
-    form P = (I - K H) P (I - K H)^T + K R_k K^T, symmetrised. Chi-square gate: a frame whose
+    form P = (I - K H) P (I - K H)^T + K R_k K^T, symmetrised, its diagonal loaded by 16 eps
+    (float32 definiteness). Chi-square gate: a frame whose
     NIS = y^T S^-1 y exceeds `gate_threshold` is not applied. A frame is invalid (skipped) when
     `radar_valid` is False, the measurement (or a needed Sigma) is not finite, or S is not
     positive definite; every quantity is computed on sanitised values and selected with
@@ -492,6 +493,13 @@ def _propagate_covariance(P0: Array, N6: Array, Qd: Array) -> tuple[Array, Array
     CPU each step is a few small fused kernels, so the structured product of `_transform`
     (no dense 12x12 Phi) is what keeps a step cheap. Padded steps (N6 = 0, Qd = 0) are exact
     identities.
+
+    Under reverse-mode autodiff the step is rematerialised (`jax.checkpoint`): the linearised
+    scan then stacks only the carry P per step, and the backward pass recomputes the two small
+    products of `_transform` from it. On XLA:CPU every stacked intermediate is one more kernel
+    per step in both directions, and those per-kernel costs, not the arithmetic, dominate the
+    gradient (60 s at 200 Hz: about 20 % faster, DESIGN 10, BENCHMARKS.md). The forward pass is
+    unchanged.
     """
 
     def step(P, transition):
@@ -499,7 +507,7 @@ def _propagate_covariance(P0: Array, N6: Array, Qd: Array) -> tuple[Array, Array
         P = _transform(P, n6) + q
         return P, jnp.diagonal(P)
 
-    return jax.lax.scan(step, P0, (N6, Qd))
+    return jax.lax.scan(jax.checkpoint(step), P0, (N6, Qd))
 
 
 # --- update -------------------------------------------------------------------------------------
@@ -557,6 +565,10 @@ def _radar_update(params: FilterParams, state: NavState, P: Array, frame):
     A = P - _mm(K, _t(PHt))
     P_joseph = A - _mm(_mm(A, _t(H)), _t(K)) + _mm(_mm(K, R_k), _t(K))
     P_post = _reset_covariance(_sym(P_joseph), dx[_TH])
+    # In float32 P's smallest eigenvalue (~1e-8 of its largest) is below rounding and a long
+    # run can end an update slightly indefinite; loading the diagonal by a few ulps keeps it
+    # positive definite (a relative change of 16 eps: 2e-6 in float32, 4e-15 in float64).
+    P_post = P_post + (16.0 * jnp.finfo(dtype).eps) * jnp.diag(jnp.diagonal(P_post))
     P_new = jnp.where(applied, P_post, P)
     state_new = inject_error(state, dx)
     state_new = jax.tree_util.tree_map(

@@ -128,14 +128,6 @@ def test_long_float32_run_stays_finite_and_positive_definite(duration, five_minu
     assert err[25:].mean() < 0.05 and err[-100:].mean() < 0.05, (err[25:].mean(), err[-100:])
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="egovel_jax/ekf/filter.py: in float32 the smallest eigenvalue of P (about 1e-8 of "
-    "the largest) is below rounding, and 2 of these 6 five-minute runs end with one radar "
-    "stamp where it is negative (-7e-11 at worst). Loading the diagonal after each update, "
-    "P += 16 eps(dtype) diag(diag(P)), keeps all 20 seeds tried positive definite (3.6e-15 "
-    "relative in float64).",
-)
 def test_float32_covariance_is_strictly_positive_definite_for_every_seed():
     smallest = {}
     for seed in range(7, 13):

@@ -1,0 +1,428 @@
+"""Filter throughput: `run_filter` (jit, vmap, grad) against a NumPy loop and filterpy (DESIGN 10).
+
+    python -m bench.bench_filter [--duration 60] [--batches 8 64] [--repeats 15] [--json PATH]
+
+Workload: `duration` s of 200 Hz IMU and 5 Hz radar (`bench._filter_data`), float32 for JAX,
+float64 for the NumPy baselines (what they would use). Figures, each from the same run:
+
+- `jax`: IMU steps/s of `ekf.jit_filter()` on one sequence (12,000 propagation steps and 300
+  updates for 60 s; timed interleaved with the gradient below), and of
+  `jit_filter(vmap(run_filter))` over 8 and 64 sequences (steps of all sequences per second;
+  `scaling` is that over the single-sequence rate);
+- `numpy_reference`: `egovel_jax.ekf.reference.run_filter_reference`, the straightforward per-step
+  NumPy implementation of the same equations (dense 12x12 Phi, `np.linalg.inv`);
+- `filterpy`: filterpy's `ExtendedKalmanFilter` driven with the same model: its `predict` with
+  our Phi and Qd per step (the nominal state mechanised in `predict_x`), its Joseph-form `update`
+  with our closed-form H, and our gate and error reset around it;
+- `gradient`: `jax.grad` of the mean squared radar-frame velocity error with respect to the
+  four noise densities of `FilterParams`, against the same loss without the gradient (`forward`)
+  and against `run_filter`. `before` is the same gradient with the covariance step of the
+  propagation not rematerialised (the code before that change), traced in the same run.
+
+Each baseline's result is checked against the reference (max velocity difference), so the
+speeds compare the same computation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench import _timing
+from bench._filter_data import NOISE, P_IMU_RADAR, R_IMU_RADAR, Streams, make_streams
+from egovel_jax import ekf
+from egovel_jax.ekf import filter as filter_module
+from egovel_jax.ekf.reference import run_filter_reference
+
+
+def _params(dtype=None):
+    return ekf.make_params(
+        R_imu_radar=R_IMU_RADAR,
+        p_imu_radar=P_IMU_RADAR,
+        measurement_covariance=0.05**2,
+        dtype=dtype,
+        **NOISE,
+    )
+
+
+def _inputs(s: Streams, steps_per_interval=None):
+    return ekf.make_filter_inputs(
+        s.t_imu, s.gyro, s.accel, s.t_radar, s.z, s.radar_cov, steps_per_interval=steps_per_interval
+    )
+
+
+# --- filterpy driven with the same model ------------------------------------------------------
+
+
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _qmul(p, q):
+    px, py, pz, pw = p
+    qx, qy, qz, qw = q
+    return np.array(
+        [
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+            pw * qw - px * qx - py * qy - pz * qz,
+        ]
+    )
+
+
+def _qexp(phi):
+    theta = math.sqrt(float(phi @ phi))
+    if theta < 1e-12:
+        return np.array([0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2], 1.0])
+    s = math.sin(0.5 * theta) / theta
+    return np.array([s * phi[0], s * phi[1], s * phi[2], math.cos(0.5 * theta)])
+
+
+def _qmat(q):
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> np.ndarray:
+    """The error-state EKF of `egovel_jax.ekf` on filterpy's `ExtendedKalmanFilter`.
+
+    filterpy holds the 12-dim error state x (zero between updates) and P; `predict_x` mechanises
+    the nominal state with the midpoint rule (module docstring of `egovel_jax.ekf.filter`), F and
+    Q are Phi = I + F dt and Qd of that step; `update` is filterpy's Joseph-form EKF update with
+    H = [R_IR^T R^T [v]x, R_IR^T R^T, R_IR^T [p_IR]x, 0]; the chi-square gate is applied before
+    it and the error reset (injection, P <- G P G^T) after it.
+
+    Returns:
+        (N, 3) posterior radar-frame velocity h(x+) at the radar stamps (float64).
+    """
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    p = {k: np.asarray(v, dtype=np.float64) for k, v in params._asdict().items()}
+    R_IR, p_IR, g_W = p["R_imu_radar"], p["p_imu_radar"], p["gravity_W"]
+    qc = [p[k] ** 2 for k in NOISE]  # gyro, accel, gyro walk, accel walk (FilterParams order)
+    R_meas = p["measurement_covariance"]
+    gate = float(p["gate_threshold"])
+    nav = {k: np.asarray(v, np.float64).copy() for k, v in init.state._asdict().items()}
+
+    class Nominal(ExtendedKalmanFilter):
+        def predict_x(self, u=0):
+            w, a, dt = u
+            R = _qmat(_qmul(nav["q_WI"], _qexp(0.5 * w * dt)))
+            acc = R @ a - g_W
+            q = _qmul(nav["q_WI"], _qexp(w * dt))
+            nav["q_WI"] = q / np.linalg.norm(q)
+            nav["p_W"] = nav["p_W"] + nav["v_W"] * dt + 0.5 * acc * dt * dt
+            nav["v_W"] = nav["v_W"] + acc * dt
+            # the error state stays zero between updates (F 0 = 0)
+
+    kf = Nominal(dim_x=12, dim_z=3)
+    kf.x = np.zeros(12)
+    kf.P = np.asarray(init.P, np.float64).copy()
+    t, tr = s.t_imu, s.t_radar
+    gyro, accel = s.gyro, s.accel
+
+    def propagate(i, t0, t1):
+        dt = t1 - t0
+        wgt = (0.5 * (t0 + t1) - t[i]) / (t[i + 1] - t[i])
+        w = (1 - wgt) * gyro[i] + wgt * gyro[i + 1] - nav["b_g"]
+        a = (1 - wgt) * accel[i] + wgt * accel[i + 1] - nav["b_a"]
+        R = _qmat(_qmul(nav["q_WI"], _qexp(0.5 * w * dt)))
+        F = np.eye(12)
+        F[0:3, 6:9] = -R * dt
+        F[3:6, 0:3] = -_skew(R @ a) * dt
+        F[3:6, 9:12] = -R * dt
+        Q = np.zeros((12, 12))
+        Q[0:3, 0:3] = R @ np.diag(qc[0]) @ R.T * dt
+        Q[3:6, 3:6] = R @ np.diag(qc[1]) @ R.T * dt
+        Q[6:9, 6:9] = np.diag(qc[2]) * dt
+        Q[9:12, 9:12] = np.diag(qc[3]) * dt
+        kf.F, kf.Q = F, Q
+        kf.predict(u=(w, a, dt))
+
+    def h(x, gyro_r):
+        """h(nominal (+) x): the measurement model at the error state x."""
+        R = _qmat(_qmul(_qexp(x[0:3]), nav["q_WI"]))
+        w = gyro_r - nav["b_g"] - x[6:9]
+        return R_IR.T @ (R.T @ (nav["v_W"] + x[3:6]) + np.cross(w, p_IR))
+
+    def H_jac(x):
+        A = R_IR.T @ _qmat(nav["q_WI"]).T
+        H = np.zeros((3, 12))
+        H[:, 0:3] = A @ _skew(nav["v_W"])
+        H[:, 3:6] = A
+        H[:, 6:9] = R_IR.T @ _skew(p_IR)
+        return H
+
+    out = np.zeros((tr.size, 3))
+
+    def update(j):
+        i = min(max(int(np.searchsorted(t, tr[j], side="right")) - 1, 0), t.size - 2)
+        wgt = min(max((tr[j] - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)
+        gyro_r = (1 - wgt) * gyro[i] + wgt * gyro[i + 1]
+        H = H_jac(kf.x)
+        y = s.z[j] - h(kf.x, gyro_r)
+        S = H @ kf.P @ H.T + R_meas
+        if float(y @ np.linalg.solve(S, y)) <= gate:
+            kf.update(s.z[j], H_jac, lambda x: h(x, gyro_r), R=R_meas)
+            dx = kf.x
+            q = _qmul(_qexp(dx[0:3]), nav["q_WI"])
+            nav["q_WI"] = q / np.linalg.norm(q)
+            nav["v_W"] = nav["v_W"] + dx[3:6]
+            nav["b_g"] = nav["b_g"] + dx[6:9]
+            nav["b_a"] = nav["b_a"] + dx[9:12]
+            G = np.eye(12)
+            G[0:3, 0:3] += 0.5 * _skew(dx[0:3])
+            P = G @ kf.P @ G.T
+            kf.P = 0.5 * (P + P.T)
+            kf.x = np.zeros(12)
+        out[j] = h(np.zeros(12), gyro_r)
+
+    j, t_cur = 0, t[0]
+    for i in range(t.size - 1):
+        while j < tr.size and tr[j] < t[i + 1]:
+            propagate(i, t_cur, tr[j])
+            t_cur = tr[j]
+            update(j)
+            j += 1
+        propagate(i, t_cur, t[i + 1])
+        t_cur = t[i + 1]
+    return out
+
+
+# --- the gradient -----------------------------------------------------------------------------
+
+
+def _velocity_loss(noise, params, inputs, init, truth):
+    p = params._replace(
+        gyro_noise_density=noise[0],
+        accel_noise_density=noise[1],
+        gyro_bias_random_walk=noise[2],
+        accel_bias_random_walk=noise[3],
+    )
+    out = ekf.run_filter(p, inputs, init)
+    err = out.radar_velocity - truth
+    return jnp.mean(err * err)
+
+
+def _propagate_covariance_without_remat(P0, N6, Qd):
+    """The covariance scan as it was before the step was rematerialised (for `before`)."""
+
+    def step(P, transition):
+        n6, q = transition
+        P = filter_module._transform(P, n6) + q
+        return P, jnp.diagonal(P)
+
+    return jax.lax.scan(step, P0, (N6, Qd))
+
+
+def _grad_fn():
+    return ekf.jit_filter(jax.grad(_velocity_loss))
+
+
+def run(
+    duration: float = 60.0,
+    batches: tuple[int, ...] = (8, 64),
+    repeats: int = 15,
+    baseline_repeats: int = 3,
+    before: bool = True,
+    gradient: bool = True,
+) -> dict:
+    """All filter figures as a JSON-ready dict (see the module docstring).
+
+    Args:
+        duration: seconds of data per sequence.
+        batches: sequence counts for the vmapped runs.
+        repeats, baseline_repeats: timed calls of the JAX functions and of the NumPy baselines.
+        before: also time the gradient as traced before the covariance step was rematerialised.
+        gradient: time the gradient at all (its compilation is the slowest part).
+    """
+    if duration <= 0:
+        raise ValueError(f"duration: expected > 0 s, found {duration}")
+    block = _timing.jax_block
+    streams = make_streams(duration)
+    params = _params()
+    inputs = _inputs(streams)
+    init = ekf.init_from_groundtruth(streams.q0, streams.v0)
+    steps = int(streams.t_imu.size - 1)
+    frames = int(streams.t_radar.size)
+
+    run_fn = ekf.jit_filter()
+    out = jax.tree_util.tree_map(np.asarray, run_fn(params, inputs, init))
+
+    # The NumPy baselines (seconds per call): a few calls, no warm-up needed.
+    ref_args = (
+        streams.t_imu,
+        streams.gyro,
+        streams.accel,
+        streams.t_radar,
+        streams.z,
+        streams.radar_cov,
+        np.ones(frames, bool),
+    )
+    t_ref = _timing.time_call(
+        lambda: run_filter_reference(params, *ref_args, init), repeats=baseline_repeats, warmup=0
+    )
+    ref = run_filter_reference(params, *ref_args, init)
+    t_fp = _timing.time_call(
+        lambda: run_filterpy(params, streams, init), repeats=baseline_repeats, warmup=0
+    )
+    v_fp = run_filterpy(params, streams, init)
+
+    # run_filter, the loss forward and the gradient(s), interleaved round by round.
+    calls = {"run_filter": lambda: run_fn(params, inputs, init)}
+    if gradient:
+        truth = jnp.asarray(streams.z_true, dtype=inputs.gyro.dtype)
+        noise = (
+            params.gyro_noise_density,
+            params.accel_noise_density,
+            params.gyro_bias_random_walk,
+            params.accel_bias_random_walk,
+        )
+        args = (noise, params, inputs, init, truth)
+        loss_fn = ekf.jit_filter(_velocity_loss)
+        grad_fn = _grad_fn()
+        calls["forward"] = lambda: loss_fn(*args)
+        calls["gradient"] = lambda: grad_fn(*args)
+        grad = [np.asarray(g) for g in grad_fn(*args)]
+        if before:
+            # `run_filter` looks `_propagate_covariance` up when it is traced, so a function
+            # traced while the old step is in place is the code before the change.
+            current = filter_module._propagate_covariance
+            filter_module._propagate_covariance = _propagate_covariance_without_remat
+            try:
+                grad_before = _grad_fn()
+                g_before = [np.asarray(g) for g in grad_before(*args)]
+            finally:
+                filter_module._propagate_covariance = current
+            calls["gradient_before"] = lambda: grad_before(*args)
+    t = _timing.time_interleaved(calls, repeats=repeats, block=block)
+    t_jax = t["run_filter"]
+    jax_rate = t_jax.rate(steps)
+
+    result = {
+        "workload": {
+            "duration_s": duration,
+            "imu_rate_hz": 200.0,
+            "radar_rate_hz": 5.0,
+            "imu_steps": steps,
+            "radar_frames": frames,
+            "steps_per_interval": int(inputs.schedule.slot_dt.shape[1]),
+            "dtype_jax": "float32",
+            "dtype_baselines": "float64",
+        },
+        "jax": {
+            "single": {"timing": t_jax, "imu_steps_per_s": jax_rate},
+            "vmap": [],
+            "max_abs_velocity_diff_vs_reference": float(
+                np.max(np.abs(out.radar_velocity - ref.radar_velocity))
+            ),
+            "applied_frames": int(out.radar_applied.sum()),
+            "speedup_vs_numpy_reference": jax_rate / t_ref.rate(steps),
+            "speedup_vs_filterpy": jax_rate / t_fp.rate(steps),
+        },
+        "numpy_reference": {
+            "timing": t_ref,
+            "imu_steps_per_s": t_ref.rate(steps),
+            "applied_frames": int(ref.radar_applied.sum()),
+        },
+        "filterpy": {
+            "timing": t_fp,
+            "imu_steps_per_s": t_fp.rate(steps),
+            "max_abs_velocity_diff_vs_reference": float(np.max(np.abs(v_fp - ref.radar_velocity))),
+        },
+    }
+    if gradient:
+        result["gradient"] = {
+            "what": "jax.grad of mean squared radar-frame velocity error w.r.t. the 4 noise "
+            "densities",
+            "timed": "interleaved with run_filter and the forward loss, round by round",
+            "forward": t["forward"],
+            "gradient": t["gradient"],
+            "gradient_over_forward": t["gradient"].median / t["forward"].median,
+            "gradient_over_run_filter": t["gradient"].median / t_jax.median,
+            "finite": bool(all(np.all(np.isfinite(g)) for g in grad)),
+        }
+        if before:
+            result["gradient"]["before"] = {
+                "what": "the same gradient without the rematerialised covariance step",
+                "gradient": t["gradient_before"],
+                "gradient_over_forward": t["gradient_before"].median / t["forward"].median,
+                "max_rel_diff_vs_after": float(
+                    max(
+                        np.max(np.abs(a - b) / (np.abs(b) + 1e-30))
+                        for a, b in zip(g_before, grad, strict=True)
+                    )
+                ),
+            }
+
+    k = int(inputs.schedule.slot_dt.shape[1])
+    for b in batches:
+        seqs = [make_streams(duration, seed=i) for i in range(b)]
+        k = max(k, *(int(_inputs(x).schedule.slot_dt.shape[1]) for x in seqs))
+        batch = ekf.stack_filter_inputs([_inputs(x, steps_per_interval=k) for x in seqs])
+        inits = [ekf.init_from_groundtruth(x.q0, x.v0) for x in seqs]
+        init_b = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *inits)
+        vrun = ekf.jit_filter(jax.vmap(ekf.run_filter, in_axes=(None, 0, 0)))
+        t_b = _timing.time_call(
+            lambda vrun=vrun, batch=batch, init_b=init_b: vrun(params, batch, init_b),
+            repeats=repeats if b <= 8 else max(3, repeats // 3),
+            block=block,
+        )
+        total = sum(int(x.t_imu.size - 1) for x in seqs)
+        result["jax"]["vmap"].append(
+            {
+                "batch": b,
+                "timing": t_b,
+                "imu_steps_per_s": t_b.rate(total),
+                "scaling_vs_single": t_b.rate(total) / jax_rate,
+            }
+        )
+    return result
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--batches", type=int, nargs="*", default=[8, 64])
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--baseline-repeats", type=int, default=3)
+    ap.add_argument("--no-before", action="store_true", help="skip the before-change gradient")
+    ap.add_argument("--json", default=None, help="write the figures here")
+    a = ap.parse_args(argv)
+    res = _timing.wrap(
+        "filter",
+        lambda: run(a.duration, tuple(a.batches), a.repeats, a.baseline_repeats, not a.no_before),
+    )
+    j = res["jax"]
+    print(f"run_filter: {j['single']['imu_steps_per_s']:.3g} IMU steps/s")
+    for v in j["vmap"]:
+        print(
+            f"  vmap {v['batch']:3d}: {v['imu_steps_per_s']:.3g} steps/s "
+            f"(x{v['scaling_vs_single']:.2f})"
+        )
+    print(
+        f"numpy reference: {res['numpy_reference']['imu_steps_per_s']:.3g} steps/s "
+        f"(jax x{j['speedup_vs_numpy_reference']:.1f}); filterpy "
+        f"{res['filterpy']['imu_steps_per_s']:.3g} (jax x{j['speedup_vs_filterpy']:.1f})"
+    )
+    g = res["gradient"]
+    print(f"gradient / forward: {g['gradient_over_forward']:.2f}")
+    if "before" in g:
+        print(f"  before: {g['before']['gradient_over_forward']:.2f}")
+    if a.json:
+        _timing.write_json(a.json, res)
+
+
+if __name__ == "__main__":
+    main()
