@@ -26,7 +26,6 @@ speeds compare the same computation.
 from __future__ import annotations
 
 import argparse
-import math
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +35,13 @@ from bench import _timing
 from bench._filter_data import NOISE, P_IMU_RADAR, R_IMU_RADAR, Streams, make_streams
 from egovel_jax import ekf
 from egovel_jax.ekf import filter as filter_module
-from egovel_jax.ekf.reference import run_filter_reference
+from egovel_jax.ekf.reference import (  # the same NumPy rotation helpers as the reference
+    _quat_exp,
+    _quat_mul,
+    _quat_to_matrix,
+    _skew,
+    run_filter_reference,
+)
 
 
 def _params(dtype=None):
@@ -56,42 +61,6 @@ def _inputs(s: Streams, steps_per_interval=None):
 
 
 # --- filterpy driven with the same model ------------------------------------------------------
-
-
-def _skew(v):
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _qmul(p, q):
-    px, py, pz, pw = p
-    qx, qy, qz, qw = q
-    return np.array(
-        [
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-            pw * qw - px * qx - py * qy - pz * qz,
-        ]
-    )
-
-
-def _qexp(phi):
-    theta = math.sqrt(float(phi @ phi))
-    if theta < 1e-12:
-        return np.array([0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2], 1.0])
-    s = math.sin(0.5 * theta) / theta
-    return np.array([s * phi[0], s * phi[1], s * phi[2], math.cos(0.5 * theta)])
-
-
-def _qmat(q):
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> np.ndarray:
@@ -118,9 +87,9 @@ def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> 
     class Nominal(ExtendedKalmanFilter):
         def predict_x(self, u=0):
             w, a, dt = u
-            R = _qmat(_qmul(nav["q_WI"], _qexp(0.5 * w * dt)))
+            R = _quat_to_matrix(_quat_mul(nav["q_WI"], _quat_exp(0.5 * w * dt)))
             acc = R @ a - g_W
-            q = _qmul(nav["q_WI"], _qexp(w * dt))
+            q = _quat_mul(nav["q_WI"], _quat_exp(w * dt))
             nav["q_WI"] = q / np.linalg.norm(q)
             nav["p_W"] = nav["p_W"] + nav["v_W"] * dt + 0.5 * acc * dt * dt
             nav["v_W"] = nav["v_W"] + acc * dt
@@ -137,7 +106,7 @@ def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> 
         wgt = (0.5 * (t0 + t1) - t[i]) / (t[i + 1] - t[i])
         w = (1 - wgt) * gyro[i] + wgt * gyro[i + 1] - nav["b_g"]
         a = (1 - wgt) * accel[i] + wgt * accel[i + 1] - nav["b_a"]
-        R = _qmat(_qmul(nav["q_WI"], _qexp(0.5 * w * dt)))
+        R = _quat_to_matrix(_quat_mul(nav["q_WI"], _quat_exp(0.5 * w * dt)))
         F = np.eye(12)
         F[0:3, 6:9] = -R * dt
         F[3:6, 0:3] = -_skew(R @ a) * dt
@@ -152,12 +121,12 @@ def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> 
 
     def h(x, gyro_r):
         """h(nominal (+) x): the measurement model at the error state x."""
-        R = _qmat(_qmul(_qexp(x[0:3]), nav["q_WI"]))
+        R = _quat_to_matrix(_quat_mul(_quat_exp(x[0:3]), nav["q_WI"]))
         w = gyro_r - nav["b_g"] - x[6:9]
         return R_IR.T @ (R.T @ (nav["v_W"] + x[3:6]) + np.cross(w, p_IR))
 
     def H_jac(x):
-        A = R_IR.T @ _qmat(nav["q_WI"]).T
+        A = R_IR.T @ _quat_to_matrix(nav["q_WI"]).T
         H = np.zeros((3, 12))
         H[:, 0:3] = A @ _skew(nav["v_W"])
         H[:, 3:6] = A
@@ -176,7 +145,7 @@ def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> 
         if float(y @ np.linalg.solve(S, y)) <= gate:
             kf.update(s.z[j], H_jac, lambda x: h(x, gyro_r), R=R_meas)
             dx = kf.x
-            q = _qmul(_qexp(dx[0:3]), nav["q_WI"])
+            q = _quat_mul(_quat_exp(dx[0:3]), nav["q_WI"])
             nav["q_WI"] = q / np.linalg.norm(q)
             nav["v_W"] = nav["v_W"] + dx[3:6]
             nav["b_g"] = nav["b_g"] + dx[6:9]
