@@ -329,7 +329,7 @@ def test_train_rejects_unusable_sources(source, tmp_path):
         T.get_config("huge")
 
 
-def test_cli_parses_typed_arguments_and_checks_data(tmp_path):
+def test_cli_parses_typed_arguments_and_checks_data(tmp_path, capsys):
     from experiments import train as cli
 
     args = cli.parse_args(
@@ -338,8 +338,14 @@ def test_cli_parses_typed_arguments_and_checks_data(tmp_path):
     assert args == cli.TrainArgs("paper", Path("d.h5"), Path("o"), True, 3, 0, True)
     with pytest.raises(SystemExit):
         cli.parse_args(["--config", "gpu", "--data", "d.h5", "--out", "o"])
+    missing = ["--data", str(tmp_path / "missing.h5"), "--out", str(tmp_path / "o")]
     with pytest.raises(FileNotFoundError, match="missing.h5"):
-        cli.main(["--data", str(tmp_path / "missing.h5"), "--out", str(tmp_path / "o")])
+        cli.run(cli.parse_args(missing))
+    # The command line reports it in one line and a nonzero exit instead of a traceback.
+    assert cli.main(missing) == 2
+    err = capsys.readouterr().err
+    assert "missing.h5" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
 
 
 TWO_DEVICE_SCRIPT = textwrap.dedent(
