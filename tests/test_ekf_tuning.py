@@ -1,5 +1,7 @@
 """Tuning by gradient through the filter: the gradient is right and fitting recovers the truth."""
 
+from concurrent.futures import ThreadPoolExecutor
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,10 @@ import pytest
 
 from egovel_jax import ekf
 from egovel_jax.ekf.tuning import NoiseModel, batch_loss, fit
+
+_COMPILER_OPTIONS = (
+    {"compiler_options": ekf.CPU_COMPILER_OPTIONS} if jax.default_backend() == "cpu" else {}
+)
 
 
 def _sequence(rng, true_sigma, duration=6.0):
@@ -39,18 +45,26 @@ def test_gradient_matches_finite_differences(x64, rng):
     inputs, init, truth = _stack(rng, 2, 0.05)
     base = ekf.make_params(measurement_covariance=0.2**2)
     noise = NoiseModel.from_params(base)
-    f = jax.jit(batch_loss, static_argnames="loss")
-    for loss in ("velocity", "nll"):
-        g = jax.jit(jax.grad(batch_loss), static_argnames="loss")(
-            noise, base, inputs, init, truth, loss=loss
-        )
+    # Compiling is nearly all of this test's time. One program per loss serves both sides: the
+    # central differences read the loss value of the same value-and-gradient executable (the
+    # primal output of its forward pass), compiled with the filter's CPU options as `fit` does.
+    # XLA compiles outside the GIL, so the two programs compile side by side on two cores.
+    value_and_grad = jax.jit(
+        jax.value_and_grad(batch_loss), static_argnames="loss", **_COMPILER_OPTIONS
+    )
+    losses = ("velocity", "nll")
+    lowered = [value_and_grad.lower(noise, base, inputs, init, truth, loss=x) for x in losses]
+    with ThreadPoolExecutor(len(lowered)) as pool:
+        compiled = list(pool.map(lambda program: program.compile(), lowered))
+    for loss_value_and_grad in compiled:
+        _, g = loss_value_and_grad(noise, base, inputs, init, truth)
         for field in ("log_measurement_sigma", "log_accel_noise_density"):
             h = 1e-5
             up = noise._replace(**{field: getattr(noise, field) + h})
             dn = noise._replace(**{field: getattr(noise, field) - h})
             fd = (
-                f(up, base, inputs, init, truth, loss=loss)
-                - f(dn, base, inputs, init, truth, loss=loss)
+                loss_value_and_grad(up, base, inputs, init, truth)[0]
+                - loss_value_and_grad(dn, base, inputs, init, truth)[0]
             ) / (2 * h)
             assert np.isfinite(float(getattr(g, field)))
             assert float(getattr(g, field)) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)

@@ -1,8 +1,9 @@
 """Shared pieces of the fault suite: a small valid sequence to damage, and CLI subprocesses.
 
-Subprocesses run with the repository root as working directory and a JAX compilation cache
-shared by the session, so that the second and later processes that compile the same training
-step load it instead of compiling again (a bit-identical executable, so results are exact).
+Subprocesses run with the repository root as working directory and the session's JAX
+compilation cache (the one tests/conftest.py sets up for the test process), so that a process
+that compiles a program this process or an earlier subprocess already compiled (the training
+step) loads it instead of compiling again (a bit-identical executable, so results are exact).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from coloradar_fixtures import write_small_sequence
@@ -31,8 +33,10 @@ def small_seq(tmp_path):
 
 
 @pytest.fixture(scope="session")
-def jax_cache(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("jax_cache")
+def jax_cache() -> Path:
+    """The test session's persistent compilation cache (tests/conftest.py), handed to the
+    subprocesses too: a program compiled in this process or in an earlier subprocess loads."""
+    return Path(jax.config.jax_compilation_cache_dir)
 
 
 def subprocess_env(jax_cache: Path | None = None) -> dict[str, str]:
@@ -59,9 +63,9 @@ def run_python(args: list[str], *, jax_cache: Path | None = None, timeout: float
     )
 
 
-def kill_when(args: list[str], marker: Path, *, jax_cache: Path | None, timeout: float = 240):
-    """Start `python ARGS`, SIGKILL it once `marker` exists; returns its (stdout, stderr)."""
-    proc = subprocess.Popen(
+def start_python(args: list[str], *, jax_cache: Path | None = None) -> subprocess.Popen:
+    """Start `python ARGS` from the repository root (stdout and stderr piped, as text)."""
+    return subprocess.Popen(
         [sys.executable, *args],
         cwd=REPO,
         env=subprocess_env(jax_cache),
@@ -69,6 +73,21 @@ def kill_when(args: list[str], marker: Path, *, jax_cache: Path | None, timeout:
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+def finish(proc: subprocess.Popen, *, timeout: float = 240) -> subprocess.CompletedProcess:
+    """Wait for a started process; its CompletedProcess (killed if it runs past `timeout`)."""
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def kill_when(proc: subprocess.Popen, marker: Path, *, timeout: float = 240):
+    """SIGKILL a started process once `marker` exists; returns its (stdout, stderr)."""
     deadline = time.monotonic() + timeout
     try:
         while not marker.exists():

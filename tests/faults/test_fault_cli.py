@@ -1,13 +1,19 @@
 """The command-line entry points on damaged input: exit code != 0, one `error:` line naming
 the file, no traceback (DESIGN 11).
 
-A few run as real subprocesses (`python -m experiments.X`); the other cases call the same
-`main(argv)` in-process, which is what the subprocess runs, without the ~4 s of imports each.
+A few run as real subprocesses (`python -m experiments.X`, started together); the other cases
+call the same `main(argv)` in-process, which is what the subprocess runs, without the ~4 s of
+imports each.
 """
 
 from __future__ import annotations
 
+import subprocess
+from pathlib import Path
+from typing import NamedTuple
+
 import numpy as np
+import pytest
 from coloradar_fixtures import write_small_sequence
 
 from egovel_jax import coloradar as cr
@@ -16,7 +22,7 @@ from experiments import build_dataset as build_cli
 from experiments import simulate as simulate_cli
 from experiments import train as train_cli
 
-from .conftest import assert_one_line_error, run_python
+from .conftest import assert_one_line_error, finish, start_python
 
 
 def _one_line(capsys, rc: int, *names: str) -> str:
@@ -31,46 +37,84 @@ def _one_line(capsys, rc: int, *names: str) -> str:
 
 
 # --- subprocesses -----------------------------------------------------------------------------
+# Each `python -m experiments.X` spends ~4 s importing before it reaches its input, so one module
+# fixture prepares the three damaged inputs and starts the three processes together (a second
+# core runs them side by side); each test then checks its own process.
 
 
-def test_fuse_cli_on_a_sequence_with_a_missing_frame(small_seq, tmp_path):
-    (small_seq / layout.ADC_DATA_DIR / "frame_2.bin").unlink()
-    run = tmp_path / "run"
+class CliRun(NamedTuple):
+    proc: subprocess.CompletedProcess
+    root: Path  # the case's folder: the sequence(s), the run and the output path inside it
+
+
+def _fuse_on_a_missing_frame(root: Path) -> list[str]:
+    seq = write_small_sequence(root, np.random.default_rng(0))[0]
+    (seq / layout.ADC_DATA_DIR / "frame_2.bin").unlink()
+    run = root / "run"
     run.mkdir()
     (run / "config.json").write_text("{}")  # past the "no trained model" check: the data fails
-    proc = run_python(
-        ["-m", "experiments.fuse", "--seq", str(small_seq), "--checkpoint", str(run),
-         "--out", str(tmp_path / "out"), "--no-progress"]
-    )  # fmt: skip
-    line = assert_one_line_error(proc, str(small_seq / layout.ADC_DATA_DIR), "frame_2.bin")
-    assert "is missing" in line
-    assert not (tmp_path / "out").exists()
+    return ["-m", "experiments.fuse", "--seq", str(seq), "--checkpoint", str(run),
+            "--out", str(root / "out"), "--no-progress"]  # fmt: skip
 
 
-def test_build_dataset_cli_on_a_truncated_frame(small_seq, tmp_path):
-    calib = cr.read_calib(tmp_path / "calib")
+def _build_dataset_on_a_truncated_frame(root: Path) -> list[str]:
+    seq = write_small_sequence(root, np.random.default_rng(0))[0]
+    calib = cr.read_calib(root / "calib")
     others = [
-        write_small_sequence(tmp_path, np.random.default_rng(i), name=name, calib=calib)[0]
+        write_small_sequence(root, np.random.default_rng(i), name=name, calib=calib)[0]
         for i, name in enumerate(("outdoors_run7", "outdoors_run2"))
     ]
-    frame = small_seq / layout.ADC_DATA_DIR / "frame_3.bin"
+    frame = seq / layout.ADC_DATA_DIR / "frame_3.bin"
     frame.write_bytes(frame.read_bytes()[:-2])
-    out = tmp_path / "ds.h5"
-    proc = run_python(
-        ["-m", "experiments.build_dataset", "--train", str(small_seq), "--val", str(others[0]),
-         "--test", str(others[1]), "--out", str(out)]
-    )  # fmt: skip
+    return ["-m", "experiments.build_dataset", "--train", str(seq), "--val", str(others[0]),
+            "--test", str(others[1]), "--out", str(root / "ds.h5")]  # fmt: skip
+
+
+def _train_on_a_missing_dataset(root: Path) -> list[str]:
+    data, out = root / "nothing.h5", root / "run"
+    return ["-m", "experiments.train", "--data", str(data), "--out", str(out)]
+
+
+SUBPROCESS_CASES = {
+    "fuse": _fuse_on_a_missing_frame,
+    "build_dataset": _build_dataset_on_a_truncated_frame,
+    "train": _train_on_a_missing_dataset,
+}
+
+
+@pytest.fixture(scope="module")
+def cli_runs(tmp_path_factory) -> dict[str, CliRun]:
+    roots = {name: tmp_path_factory.mktemp(name) for name in SUBPROCESS_CASES}
+    args = {name: make(roots[name]) for name, make in SUBPROCESS_CASES.items()}
+    procs = {name: start_python(a) for name, a in args.items()}
+    try:
+        return {name: CliRun(finish(proc), roots[name]) for name, proc in procs.items()}
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+
+
+def test_fuse_cli_on_a_sequence_with_a_missing_frame(cli_runs):
+    proc, root = cli_runs["fuse"]
+    adc_dir = root / "outdoors_run0" / layout.ADC_DATA_DIR
+    line = assert_one_line_error(proc, str(adc_dir), "frame_2.bin")
+    assert "is missing" in line
+    assert not (root / "out").exists()
+
+
+def test_build_dataset_cli_on_a_truncated_frame(cli_runs):
+    proc, root = cli_runs["build_dataset"]
+    frame = root / "outdoors_run0" / layout.ADC_DATA_DIR / "frame_3.bin"
     line = assert_one_line_error(proc, str(frame))
     assert "ADC frame of 6142 bytes, expected 6144" in line
-    assert not out.exists() and not list(tmp_path.glob(".ds.h5*"))
+    assert not (root / "ds.h5").exists() and not list(root.glob(".ds.h5*"))
 
 
-def test_train_cli_on_a_missing_dataset(tmp_path):
-    data = tmp_path / "nothing.h5"
-    proc = run_python(
-        ["-m", "experiments.train", "--data", str(data), "--out", str(tmp_path / "run")]
-    )
-    assert_one_line_error(proc, str(data))
+def test_train_cli_on_a_missing_dataset(cli_runs):
+    proc, root = cli_runs["train"]
+    assert_one_line_error(proc, str(root / "nothing.h5"))
 
 
 # --- in-process main(argv) --------------------------------------------------------------------

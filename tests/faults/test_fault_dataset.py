@@ -19,7 +19,7 @@ from egovel_jax import coloradar, dataset
 from egovel_jax.coloradar import layout
 from egovel_jax.radar import CubeConfig
 
-from .conftest import kill_when
+from .conftest import kill_when, start_python
 
 SMALL = (CubeConfig(range_bins=16, angle_bins=6),)
 
@@ -104,7 +104,7 @@ def test_sigkill_mid_build_leaves_nothing_that_reads_as_complete(seq, tmp_path, 
     script = tmp_path / "build.py"
     script.write_text(BUILD_SCRIPT)
     out = tmp_path / "ds.h5"
-    kill_when([str(script), str(seq), str(out)], Path(str(out) + ".paused"), jax_cache=None)
+    kill_when(start_python([str(script), str(seq), str(out)]), Path(str(out) + ".paused"))
     assert not out.exists()
     (partial,) = _leftovers(tmp_path, "ds.h5")  # the killed writer's temporary file
     # Killed before h5py flushed, it is not even valid HDF5; either way it is refused.

@@ -2,9 +2,10 @@
 unwritable output folder and a full disk.
 
 The kill test runs a small training script (a tiny CV-RDCNet on `train.synthetic_source`) as a
-subprocess, kills it with SIGKILL inside epoch 2 (after epoch 1's checkpoint), resumes it with
-`resume=True` (what `experiments.train --resume` does) and requires the final metrics JSONL
-(timing fields aside) and the parameters to equal those of an uninterrupted run bit for bit.
+subprocess, kills it with SIGKILL inside epoch 2 (after epoch 1's checkpoint), resumes it in a
+new process with `resume=True` (what `experiments.train --resume` does) and requires the final
+metrics JSONL (timing fields aside) and the parameters to equal those of an uninterrupted run
+(the same training, in the test process) bit for bit.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from egovel_jax import checkpoint as ckpt
 from egovel_jax import train as T
 from egovel_jax.nn.config import ModelConfig
 
-from .conftest import kill_when, run_python
+from .conftest import finish, kill_when, run_python, start_python
 
 EPOCHS = 3
 TIMING = ("train_seconds", "train_samples_per_s", "epoch_seconds")
@@ -38,7 +39,8 @@ CONFIG = T.RunConfig(
 )
 
 TRAIN_SCRIPT = '''
-"""Train the tiny test model; --pause-at EPOCH:BATCH stops there (for the parent to kill)."""
+"""Train the tiny test model; --pause-at EPOCH:BATCH stops there (for the parent to kill);
+--start-when FILE waits, after the imports, until FILE exists."""
 import argparse, logging, pathlib, time
 
 p = argparse.ArgumentParser()
@@ -46,6 +48,7 @@ p.add_argument("out")
 p.add_argument("--epochs", type=int, default=3)
 p.add_argument("--resume", action="store_true")
 p.add_argument("--pause-at", default=None)
+p.add_argument("--start-when", default=None)
 a = p.parse_args()
 logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 logging.getLogger("absl").setLevel(logging.ERROR)
@@ -81,6 +84,8 @@ class Pausing:
 if a.pause_at:
     epoch, batch = (int(x) for x in a.pause_at.split(":"))
     source = Pausing(source, epoch, batch)
+while a.start_when and not pathlib.Path(a.start_when).exists():  # imported; wait for the go
+    time.sleep(0.02)
 T.train(CONFIG, source, a.out, seed=0, resume=a.resume, progress=False)
 '''
 
@@ -118,23 +123,35 @@ def runs(tmp_path_factory, jax_cache) -> Runs:
     root = tmp_path_factory.mktemp("train_faults")
     script = root / "train_tiny.py"
     script.write_text(TRAIN_SCRIPT)
-    a = root / "uninterrupted"
-    done = run_python([str(script), str(a), "--epochs", str(EPOCHS)], jax_cache=jax_cache)
+    a, b = root / "uninterrupted", root / "killed"
+    go_kill, go_resume = root / "kill.go", root / "resume.go"
+    # Both subprocesses start now and spend their ~4 s of imports beside the reference run
+    # below (a second core), then wait for their go file: the resumed process looks at the
+    # killed run's folder only after the kill.
+    args = [str(script), str(b), "--epochs", str(EPOCHS)]
+    killed = start_python(
+        [*args, "--pause-at", "2:2", "--start-when", str(go_kill)], jax_cache=jax_cache
+    )
+    resumed = start_python([*args, "--resume", "--start-when", str(go_resume)], jax_cache=jax_cache)
+    try:
+        # The reference run trains in this process (what the script does); its compiled steps
+        # land in the session's compilation cache, from which both subprocesses load the very
+        # same executables instead of compiling them again.
+        T.train(CONFIG, T.synthetic_source(40, (4, 8, 8), seed=0), a, seed=0, progress=False)
+        go_kill.touch()
+        kill_when(killed, Path(str(b) + ".paused"))
+        at_kill = (
+            sorted(int(p.name) for p in (b / ckpt.STEPS_DIR).iterdir() if p.name.isdigit()),
+            _metrics(b),
+        )
+        go_resume.touch()
+        done = finish(resumed)
+    finally:
+        for proc in (killed, resumed):
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
     assert done.returncode == 0, done.stderr
-    b = root / "killed"
-    kill_when(
-        [str(script), str(b), "--epochs", str(EPOCHS), "--pause-at", "2:2"],
-        Path(str(b) + ".paused"),
-        jax_cache=jax_cache,
-    )
-    at_kill = (
-        sorted(int(p.name) for p in (b / ckpt.STEPS_DIR).iterdir() if p.name.isdigit()),
-        _metrics(b),
-    )
-    resumed = run_python(
-        [str(script), str(b), "--epochs", str(EPOCHS), "--resume"], jax_cache=jax_cache
-    )
-    assert resumed.returncode == 0, resumed.stderr
     return Runs(script, a, at_kill, b, root)
 
 
