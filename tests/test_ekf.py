@@ -11,8 +11,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 from test_ekf_trajectory import (
     GRAVITY_W,
+    NOISE,
     P_IMU_RADAR,
     R_IMU_RADAR,
+    filter_params,
     radar_readings,
     simulate,
     stamps,
@@ -21,7 +23,6 @@ from test_ekf_trajectory import (
 from egovel_jax import ekf, so3
 from egovel_jax.ekf.reference import measurement_jacobian_closed_form, run_filter_reference
 
-NOISE = dict(gyro_noise=9e-5, accel_noise=1e-3, gyro_walk=1e-5, accel_walk=1e-4)
 # Most tests use one input shape (12 s of 200 Hz IMU, 60 radar frames, 88 steps per interval)
 # so that they share one compiled filter per dtype: compiling dominates the test time.
 DURATION = 12.0
@@ -30,20 +31,6 @@ STEPS = 88
 OPTS = ekf.CPU_COMPILER_OPTIONS
 RUN = jax.jit(ekf.run_filter, compiler_options=OPTS)
 VMAP_RUN = jax.jit(jax.vmap(ekf.run_filter, in_axes=(None, 0, 0)), compiler_options=OPTS)
-
-
-def _params(dtype=None, **kw):
-    base = dict(
-        gyro_noise_density=NOISE["gyro_noise"],
-        accel_noise_density=NOISE["accel_noise"],
-        gyro_bias_random_walk=NOISE["gyro_walk"],
-        accel_bias_random_walk=NOISE["accel_walk"],
-        R_imu_radar=R_IMU_RADAR,
-        p_imu_radar=P_IMU_RADAR,
-        measurement_covariance=0.05**2,
-    )
-    base.update(kw)
-    return ekf.make_params(dtype=dtype, **base)
 
 
 def _inputs(seq, dtype=None, **kw):
@@ -66,7 +53,7 @@ def _np(tree):
 
 
 def test_autodiff_jacobian_matches_closed_form_and_finite_differences(rng, x64):
-    params = _params()
+    params = filter_params()
     jac = jax.jit(ekf.measurement_jacobian, compiler_options=OPTS)
     model = jax.jit(
         lambda st, dx, g: ekf.measurement_model(params, ekf.inject_error(st, dx), g),
@@ -293,14 +280,14 @@ def _compare(out, ref, rtol, atol_state, atol_cov):
 def faulty():
     seq, raw = _faulty_sequence()
     with jax.enable_x64(True):
-        ref = run_filter_reference(_params(**FAULTY_PARAMS), init=_init(seq), **raw)
+        ref = run_filter_reference(filter_params(**FAULTY_PARAMS), init=_init(seq), **raw)
     return seq, raw, ref
 
 
 @pytest.fixture(scope="module")
 def faulty_float32(faulty):
     seq, raw, _ = faulty
-    params = _params(**FAULTY_PARAMS, dtype=jnp.float32)
+    params = filter_params(**FAULTY_PARAMS, dtype=jnp.float32)
     inputs = ekf.make_filter_inputs(**raw, steps_per_interval=STEPS, dtype=jnp.float32)
     init = _init(seq, dtype=jnp.float32)
     return params, inputs, init, _np(RUN(params, inputs, init))
@@ -313,7 +300,7 @@ def test_reference_float64_matches_tightly(faulty, x64):
     assert ref.radar_invalid[[0, 5, 6, 7, 8, 9, 20, 25, 27, 59]].all()
     assert ref.radar_applied.sum() > 45
     inputs = ekf.make_filter_inputs(**raw, steps_per_interval=STEPS)
-    out = _np(RUN(_params(**FAULTY_PARAMS), inputs, _init(seq)))
+    out = _np(RUN(filter_params(**FAULTY_PARAMS), inputs, _init(seq)))
     _compare(out, ref, rtol=1e-9, atol_state=1e-10, atol_cov=1e-14)
 
 
@@ -361,7 +348,7 @@ def batched_runs():
     at the truth, with every radar frame invalid (propagation alone). The batch is padded.
     """
     with jax.enable_x64(True):
-        params = _params(network_cov_weight=1.0)
+        params = filter_params(network_cov_weight=1.0)
         rng = np.random.default_rng(10)
         seqs, singles, inits = [], [], []
         for r in range(MC_RUNS):
@@ -495,7 +482,7 @@ def test_vmap_over_padded_sequences_matches_the_reference(batched_runs, x64):
 
 def test_jit_matches_the_plain_call(faulty, x64):
     seq, raw, _ = faulty
-    params = _params(**FAULTY_PARAMS)
+    params = filter_params(**FAULTY_PARAMS)
     inputs = ekf.make_filter_inputs(**raw, steps_per_interval=STEPS)
     plain = _np(ekf.run_filter(params, inputs, _init(seq)))
     jitted = _np(RUN(params, inputs, _init(seq)))
@@ -534,7 +521,7 @@ def test_grad_through_a_sequence_matches_finite_differences(x64):
         steps_per_interval=STEPS,
     )
     z_true = radar_readings(seq.truth_radar)
-    params = _params(network_cov_weight=0.5, gate_threshold=1e6)  # no gate decision flips
+    params = filter_params(network_cov_weight=0.5, gate_threshold=1e6)  # no gate decision flips
     init = _init(seq)
     grad = jax.jit(jax.grad(_loss), compiler_options=OPTS)(params, inputs, init, z_true)
     leaves = jax.tree_util.tree_leaves(grad)
@@ -649,7 +636,7 @@ def test_init_from_data_levels_and_uses_the_first_radar_velocity(x64):
     R_WI = Rotation.from_euler("ZYX", [1.0, 0.15, -0.1]).as_matrix()
     accel = np.broadcast_to(GRAVITY_W @ R_WI, (t.size, 3))  # static: reads R^T g
     gyro = np.broadcast_to([0.02, -0.01, 0.03], (t.size, 3))
-    params = _params()
+    params = filter_params()
     v_W = np.array([1.0, -0.5, 0.2])
     state = ekf.NavState(
         jnp.asarray(Rotation.from_matrix(R_WI).as_quat()),
@@ -679,7 +666,7 @@ def test_init_from_data_levels_and_uses_the_first_radar_velocity(x64):
 @pytest.mark.slow
 def test_one_hour_float32_stays_finite_and_positive_definite():
     seq = simulate(3600.0, radar_std=0.05, vary_radar_cov=True, seed=11, scale=0.5, **NOISE)
-    params = _params(network_cov_weight=1.0, dtype=jnp.float32)
+    params = filter_params(network_cov_weight=1.0, dtype=jnp.float32)
     out = RUN(params, _inputs(seq, dtype=jnp.float32), _init(seq, dtype=jnp.float32))
     P = np.asarray(out.radar_P, dtype=np.float64)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(out))

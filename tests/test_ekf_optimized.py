@@ -12,29 +12,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_ekf_trajectory import P_IMU_RADAR, R_IMU_RADAR, radar_readings, simulate
+from test_ekf_trajectory import NOISE, filter_params, radar_readings, simulate
 
 from egovel_jax import ekf
 from egovel_jax.ekf import filter as filter_module
 from egovel_jax.ekf.reference import run_filter_reference
 
-NOISE = dict(gyro_noise=9e-5, accel_noise=1e-3, gyro_walk=1e-5, accel_walk=1e-4)
 STEPS = 88  # one interval shape for every sequence here: one compilation per function
 
 
-def _params(dtype=None, **kw):
-    base = dict(
-        gyro_noise_density=NOISE["gyro_noise"],
-        accel_noise_density=NOISE["accel_noise"],
-        gyro_bias_random_walk=NOISE["gyro_walk"],
-        accel_bias_random_walk=NOISE["accel_walk"],
-        R_imu_radar=R_IMU_RADAR,
-        p_imu_radar=P_IMU_RADAR,
-        measurement_covariance=0.05**2,
-        network_cov_weight=0.5,
-    )
-    base.update(kw)
-    return ekf.make_params(dtype=dtype, **base)
+def _params(dtype=None, **overrides):
+    return filter_params(dtype, **{"network_cov_weight": 0.5, **overrides})
 
 
 def _sequence(duration, seed):

@@ -75,6 +75,27 @@ def truth(t, scale: float = 1.0) -> Truth:
     return Truth(t=t, R=R, q=q, v_W=v, p_W=p, a_W=a, w_I=w_I)
 
 
+# The 3DM-GX5-25-like noise the filter tests simulate with and tune the filter to (DESIGN 9).
+NOISE = dict(gyro_noise=9e-5, accel_noise=1e-3, gyro_walk=1e-5, accel_walk=1e-4)
+
+
+def filter_params(dtype=None, **overrides):
+    """`ekf.make_params` matched to `simulate(..., **NOISE)` and this file's extrinsics."""
+    from egovel_jax import ekf
+
+    base = dict(
+        gyro_noise_density=NOISE["gyro_noise"],
+        accel_noise_density=NOISE["accel_noise"],
+        gyro_bias_random_walk=NOISE["gyro_walk"],
+        accel_bias_random_walk=NOISE["accel_walk"],
+        R_imu_radar=R_IMU_RADAR,
+        p_imu_radar=P_IMU_RADAR,
+        measurement_covariance=0.05**2,
+    )
+    base.update(overrides)
+    return ekf.make_params(dtype=dtype, **base)
+
+
 def imu_readings(tr: Truth) -> tuple[np.ndarray, np.ndarray]:
     """Exact gyro (rad/s) and accelerometer (m/s^2) readings in the IMU frame."""
     accel = np.einsum("nji,nj->ni", tr.R, tr.a_W + GRAVITY_W[None])

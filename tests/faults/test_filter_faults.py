@@ -28,11 +28,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_ekf_trajectory import P_IMU_RADAR, R_IMU_RADAR, radar_readings, simulate
+from test_ekf_trajectory import (
+    NOISE,
+    filter_params,
+    radar_readings,
+    simulate,
+)
 
 from egovel_jax import ekf
 
-NOISE = dict(gyro_noise=9e-5, accel_noise=1e-3, gyro_walk=1e-5, accel_walk=1e-4)
 BIASES = dict(b_g0=(0.003, -0.002, 0.001), b_a0=(0.05, -0.04, 0.02))
 RADAR_RATE = 5.0
 RUN = ekf.jit_filter()
@@ -44,17 +48,7 @@ def _sequence(duration: float, seed: int = 7):
 
 
 def _params():
-    return ekf.make_params(
-        gyro_noise_density=NOISE["gyro_noise"],
-        accel_noise_density=NOISE["accel_noise"],
-        gyro_bias_random_walk=NOISE["gyro_walk"],
-        accel_bias_random_walk=NOISE["accel_walk"],
-        R_imu_radar=R_IMU_RADAR,
-        p_imu_radar=P_IMU_RADAR,
-        measurement_covariance=0.05**2,
-        network_cov_weight=1.0,
-        dtype=F32,
-    )
+    return filter_params(F32, network_cov_weight=1.0)
 
 
 def _run(seq, *, t_imu=None, gyro=None, accel=None, t_radar=None, z=None, valid=None, steps=None):
