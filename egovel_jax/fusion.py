@@ -113,12 +113,15 @@ def network_predictions(
         total=seq.num_frames, desc=f"CV-RDCNet {seq.name}", unit="frame", disable=not progress
     )
     for start in range(0, seq.num_frames, batch_size):
-        idx = range(start, min(start + batch_size, seq.num_frames))
+        idx = list(range(start, min(start + batch_size, seq.num_frames)))
+        # The short last batch repeats its last frame up to the full size, so the cube and the
+        # network compile once per sequence instead of again for the tail.
         adc = np.stack([seq.adc_frame_raw(i) for i in idx])
+        adc = np.concatenate([adc, np.repeat(adc[-1:], batch_size - len(idx), axis=0)])
         cubes = np.asarray(cube_fn(adc)) * inv_scale
         m, c = predict(model, cubes, batch_size=batch_size)
-        means.append(m)
-        covs.append(c)
+        means.append(m[: len(idx)])
+        covs.append(c[: len(idx)])
         bar.update(len(idx))
     bar.close()
     return np.concatenate(means), np.concatenate(covs)
