@@ -860,16 +860,24 @@ class EarlyStopping(NamedTuple):
 
 
 def update_early_stopping(
-    state: EarlyStopping, epoch: int, val_loss: float, *, patience: int, min_delta: float
+    state: EarlyStopping,
+    epoch: int,
+    val_loss: float,
+    *,
+    patience: int,
+    min_delta: float,
+    min_epochs: int = 0,
 ) -> tuple[EarlyStopping, bool]:
     """One epoch's update: an improvement is `val_loss < best - min_delta` (a NaN never is);
-    stop once `patience` epochs in a row bring none. Returns (new state, improved)."""
+    stop once `patience` epochs in a row bring none, but never within the first `min_epochs`
+    (the mean warm-up). Returns (new state, improved)."""
     improved = bool(val_loss < state.best_val_loss - min_delta)
     if improved:
         state = EarlyStopping(float(val_loss), int(epoch), 0, False)
     else:
         state = state._replace(epochs_without_improvement=state.epochs_without_improvement + 1)
-    return state._replace(stopped=state.epochs_without_improvement >= patience), improved
+    stop = state.epochs_without_improvement >= patience and epoch > min_epochs
+    return state._replace(stopped=stop), improved
 
 
 def _run_config_dict(run_config: RunConfig, seed: int) -> dict[str, Any]:
@@ -1027,10 +1035,13 @@ def train(
                 current, source, "val", batch_size=tc.batch_size, train_config=tc, mesh=mesh
             )
             stopping, improved = update_early_stopping(
-                stopping, epoch, val.loss, patience=tc.patience, min_delta=tc.min_delta
+                stopping,
+                epoch,
+                val.loss,
+                patience=tc.patience,
+                min_delta=tc.min_delta,
+                min_epochs=tc.mean_warmup_epochs,
             )
-            if epoch <= tc.mean_warmup_epochs:
-                stopping = stopping._replace(stopped=False)
             epoch_done = epoch
             record = {
                 "epoch": epoch,
