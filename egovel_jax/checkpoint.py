@@ -9,25 +9,24 @@ A run directory holds everything needed to resume training or to predict:
         train     {"opt_state", "rng", "step"}
         progress  JSON: epoch, early-stopping state, metric history
     RUN/checkpoint_checksums/<epoch>.json  size and SHA-256 of every file of that step
-    RUN/checkpoint_previous/<epoch>/       the step that was latest before the last save
     RUN/checkpoint_damaged/                steps found damaged, moved aside (kept for inspection)
     RUN/metrics.jsonl, RUN/learning_curve.png (written by `egovel_jax.train`)
 
-Only the latest step and the step with the lowest validation loss are kept (orbax
-`preservation_policy`: any of LatestN(1), BestN(1)). Saves are synchronous so that a step on
-disk is complete before the training loop moves on (a kill leaves at worst an orbax temporary
-directory, which is ignored and cleaned up).
+orbax decides which steps stay (`preservation_policy`: any of LatestN(2), BestN(1)): the latest
+step, the one before it and the step with the lowest validation loss. Saves are synchronous so
+that a step on disk is complete before the training loop moves on (a kill leaves at worst an
+orbax temporary directory, which is ignored and cleaned up). Reading a run (`read_only=True`,
+what `inference.load_trained_model` does) creates, moves and deletes nothing.
 
-Faults (DESIGN 11):
+Faults (docs/design.md §11):
 - an output folder that cannot be created or written, or a disk with less than
   `MIN_FREE_BYTES` free, raises `OutputDirError` when the run's metadata is first written and
   when a writable `RunCheckpoints` is opened, i.e. before training starts; a save that would
   not fit on the disk is refused before orbax writes anything;
 - a damaged step (a file whose size or SHA-256 differs from the one recorded at save time, or
   one orbax cannot read) is never restored silently. `restore("latest")` then falls back, with
-  a warning, to the newest intact step: the other kept step, or the snapshot of the step that
-  was latest before the last save (hard links, so it costs no space while orbax keeps it too).
-  A writable store moves the damaged steps to `checkpoint_damaged/` so that training can save
+  a warning, to the newest intact step (the step before the latest is kept for this). A
+  writable store moves the damaged steps to `checkpoint_damaged/` so that training can save
   those epochs again. `restore("best")` or an explicit step raises `DamagedCheckpointError`.
 """
 
@@ -58,7 +57,6 @@ CONFIG_FILE = "config.json"
 NORM_FILE = "norm_stats.json"
 STEPS_DIR = "checkpoints"
 CHECKSUMS_DIR = "checkpoint_checksums"
-PREVIOUS_DIR = "checkpoint_previous"
 DAMAGED_DIR = "checkpoint_damaged"
 ITEMS = ("model", "train", "progress")
 BEST_METRIC = "val_loss"
@@ -263,36 +261,41 @@ def _file_digests(step_dir: Path) -> dict[str, list]:
     return out
 
 
-def _link_tree(src: Path, dst: Path) -> None:
-    """Copy a directory tree as hard links (no extra space), or as plain copies where the
-    filesystem has no hard links."""
-
-    def link(a, b):
-        try:
-            os.link(a, b)
-        except OSError:
-            shutil.copy2(a, b)
-
-    shutil.copytree(src, dst, copy_function=link)
+#: Steps orbax keeps besides the best one: the latest and the one before it, so that a damaged
+#: latest step has an intact predecessor to fall back to.
+KEEP_LATEST = 2
 
 
-def _manager(path: Path, *, read_only: bool) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(
-        preservation_policy=preservation.AnyPreservationPolicy(
+def _manager(path: Path, *, writable: bool, lightweight: bool = False) -> ocp.CheckpointManager:
+    """orbax's manager of the step directory `path`.
+
+    Writable: it creates the directory, removes the temporary directories of an interrupted save
+    and retains steps by `preservation_policy`: any of LatestN(KEEP_LATEST), BestN(1) by
+    validation loss. Otherwise it is the same manager, made not to create, clean up or delete
+    anything (and never asked to save). It does not use orbax's `read_only` option: that option
+    only adds a "Given directory is read only" warning to every open.
+
+    `lightweight`: do not read the steps' metadata (their metrics) when opening; for a directory
+    holding a step whose `_CHECKPOINT_METADATA` orbax cannot parse (it then fails to open).
+    """
+    policy = None
+    if writable:
+        policy = preservation.AnyPreservationPolicy(
             [
-                preservation.LatestN(n=1),
+                preservation.LatestN(n=KEEP_LATEST),
                 # BestN keeps the last n after an ascending sort; reverse=True so the
                 # lowest validation loss is the one kept.
                 preservation.BestN(get_metric_fn=_finite_metric, reverse=True, n=1),
             ]
-        ),
+        )
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=policy,
         best_fn=_finite_metric,
         best_mode="min",
         enable_async_checkpointing=False,
-        save_interval_steps=0 if read_only else 1,
-        create=not read_only,
-        read_only=read_only,
-        cleanup_tmp_directories=not read_only,
+        create=writable,
+        cleanup_tmp_directories=writable,
+        lightweight_initialize=lightweight,
     )
     return ocp.CheckpointManager(
         path.absolute(),
@@ -310,7 +313,7 @@ class RunCheckpoints:
 
     Args:
         run_dir: the run directory; steps live in `run_dir/checkpoints`.
-        read_only: open an existing run without creating or deleting anything.
+        read_only: open an existing run without creating, moving or deleting anything.
         min_free_bytes: a writable store first checks (`check_output_dir`) that the run
             directory can be written and that its disk has this much space free.
 
@@ -333,15 +336,12 @@ class RunCheckpoints:
             raise FileNotFoundError(f"{path}: no checkpoints (directory not found)")
         if not read_only:
             check_output_dir(self.run_dir, min_free_bytes)
-            for stale in self.run_dir.glob(f"{PREVIOUS_DIR}.*-*"):  # a kill mid-snapshot
-                shutil.rmtree(stale, ignore_errors=True)
-        self._writer = jax.process_index() == 0
-        self._shadow: Path | None = None
+        self._writer = jax.process_index() == 0 and not read_only
         # Steps found damaged while opening (orbax reads every step's metadata at start-up and
         # fails on one it cannot parse); `restore("latest")` reports its fallback from them.
         self._damaged_at_open: dict[int, DamagedCheckpointError] = {}
         try:
-            self._manager = _manager(path, read_only=read_only)
+            self._manager = _manager(path, writable=not read_only)
         except Exception as e:  # orbax raises what its JSON/tensorstore layers raise
             self._open_without_damaged_steps(path, e)
 
@@ -366,19 +366,11 @@ class RunCheckpoints:
         for step, e in damaged.items():
             log.warning("checkpoint step %d is damaged: %s", step, e)
         self._damaged_at_open = damaged
-        if self.read_only:  # open a view of the intact steps (symbolic links), change nothing
-            self._shadow = Path(tempfile.mkdtemp(prefix="egovel-checkpoints-"))
-            for c in path.iterdir():
-                if c.is_dir() and c.name.isdigit() and int(c.name) not in damaged:
-                    os.symlink(c.absolute(), self._shadow / c.name)
-            self._manager = _manager(self._shadow, read_only=True)
+        if self.read_only:  # change nothing: open without reading the steps' metadata
+            self._manager = _manager(path, writable=False, lightweight=True)
             return
-        self._set_aside(sorted(damaged), min(damaged))
-        prev = self.previous_step()
-        intact = [int(c.name) for c in path.iterdir() if c.is_dir() and c.name.isdigit()]
-        if prev is not None and prev not in intact and prev > max(intact, default=-1):
-            self._restore_snapshot(prev)  # so that `latest_step()` sees it (train() asks)
-        self._manager = _manager(path, read_only=False)
+        self._set_aside(sorted(damaged))
+        self._manager = _manager(path, writable=True)
 
     def __enter__(self) -> RunCheckpoints:
         return self
@@ -388,9 +380,6 @@ class RunCheckpoints:
 
     def close(self) -> None:
         self._manager.close()
-        if self._shadow is not None:
-            shutil.rmtree(self._shadow, ignore_errors=True)
-            self._shadow = None
 
     def all_steps(self) -> list[int]:
         return list(self._manager.all_steps())
@@ -402,21 +391,11 @@ class RunCheckpoints:
         return self._manager.best_step()
 
     # -- paths ------------------------------------------------------------------------------
-    def _step_dir(self, step: int, previous: bool = False) -> Path:
-        return self.run_dir / (PREVIOUS_DIR if previous else STEPS_DIR) / str(step)
+    def _step_dir(self, step: int) -> Path:
+        return self.run_dir / STEPS_DIR / str(step)
 
-    def _checksum_file(self, step: int, previous: bool = False) -> Path:
-        if previous:
-            return self.run_dir / PREVIOUS_DIR / f"{step}.sha256.json"
+    def _checksum_file(self, step: int) -> Path:
         return self.run_dir / CHECKSUMS_DIR / f"{step}.json"
-
-    def previous_step(self) -> int | None:
-        """The step held in the `checkpoint_previous/` snapshot, if any."""
-        d = self.run_dir / PREVIOUS_DIR
-        if not d.is_dir():
-            return None
-        steps = [int(c.name) for c in d.iterdir() if c.is_dir() and c.name.isdigit()]
-        return max(steps) if steps else None
 
     # -- saving -----------------------------------------------------------------------------
     def save(
@@ -428,16 +407,16 @@ class RunCheckpoints:
         progress: dict[str, Any],
         val_loss: float,
     ) -> None:
-        """Write one step (blocking); older steps that are neither latest nor best are deleted.
-
-        Before orbax writes, the step that is latest now is snapshot (hard links) into
-        `checkpoint_previous/`, so that a damaged new step can fall back to it; after the write,
-        the sizes and SHA-256 of the new step's files are recorded.
+        """Write one step (blocking) and record the sizes and SHA-256 of its files; orbax then
+        deletes the steps its preservation policy no longer keeps (see `_manager`).
 
         Raises:
+            CheckpointError: the store was opened read-only.
             OutputDirError: the disk has not room for the step (about the size of the arrays);
                 nothing is written and the previous checkpoints are intact.
         """
+        if self.read_only:
+            raise CheckpointError(f"{self.run_dir / STEPS_DIR}: opened read-only, cannot save")
         progress = json.loads(json.dumps(progress, default=_json_default))
         need = int(1.5 * _tree_bytes(model, train)) + MIN_FREE_BYTES // 4
         free = shutil.disk_usage(self.run_dir).free
@@ -447,9 +426,6 @@ class RunCheckpoints:
                 f"to save checkpoint {step}; the last complete checkpoint is step "
                 f"{self.latest_step()} (free some space and resume)"
             )
-        prev = self.latest_step()
-        if self._writer and prev is not None and prev != self.previous_step():
-            self._snapshot(prev)
         self._manager.save(
             int(step),
             args=ocp.args.Composite(
@@ -475,22 +451,6 @@ class RunCheckpoints:
             if f.stem not in kept:
                 f.unlink(missing_ok=True)
 
-    def _snapshot(self, step: int) -> None:
-        """Replace `checkpoint_previous/` by hard links to step `step` (and its checksums)."""
-        final = self.run_dir / PREVIOUS_DIR
-        tmp = self.run_dir / f"{PREVIOUS_DIR}.tmp-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        _link_tree(self._step_dir(step), tmp / str(step))
-        sums = self._checksum_file(step)
-        if sums.is_file():
-            shutil.copy2(sums, tmp / f"{step}.sha256.json")
-        old = self.run_dir / f"{PREVIOUS_DIR}.old-{os.getpid()}"
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
-
     # -- restoring --------------------------------------------------------------------------
     def resolve_step(self, which: int | str) -> int:
         """An explicit step, or "latest" / "best"; CheckpointError if there is none."""
@@ -508,23 +468,25 @@ class RunCheckpoints:
             if step is None:
                 raise CheckpointError(f"{self.run_dir / STEPS_DIR}: holds no checkpoint")
             return int(step)
+        if int(which) in self._damaged_at_open:
+            raise self._damaged_at_open[int(which)]
         if int(which) not in self.all_steps():
             raise CheckpointError(
                 f"{self.run_dir / STEPS_DIR}: no step {which}; available {self.all_steps()}"
             )
         return int(which)
 
-    def verify(self, step: int, *, previous: bool = False) -> None:
+    def verify(self, step: int) -> None:
         """Compare a step's files with the sizes and SHA-256 recorded when it was saved.
 
         Raises:
             DamagedCheckpointError: naming the first file that is missing or differs. A step
                 saved without a record (an older run) passes; orbax's own checks remain.
         """
-        sums = self._checksum_file(step, previous)
+        sums = self._checksum_file(step)
         if not sums.is_file():
             return
-        where = self._step_dir(step, previous)
+        where = self._step_dir(step)
         try:
             recorded = json.loads(sums.read_text())
         except (OSError, json.JSONDecodeError) as e:
@@ -583,31 +545,27 @@ class RunCheckpoints:
             )
 
     def _restore_step(
-        self, step: int, previous: bool, model_target: Any, train_target: Any | None
+        self, step: int, model_target: Any, train_target: Any | None
     ) -> dict[str, Any]:
-        where = self._step_dir(step, previous)
-        self.verify(step, previous=previous)
-        manager = _manager(where.parent, read_only=True) if previous else self._manager
+        where = self._step_dir(step)
+        self.verify(step)
+        manager = self._manager
+        self._check_shapes(manager, step, "model", model_target, where)
+        if train_target is not None:
+            self._check_shapes(manager, step, "train", train_target, where)
+        items = {
+            "model": ocp.args.StandardRestore(model_target),
+            "progress": ocp.args.JsonRestore(),
+        }
+        if train_target is not None:
+            items["train"] = ocp.args.StandardRestore(train_target)
         try:
-            self._check_shapes(manager, step, "model", model_target, where)
-            if train_target is not None:
-                self._check_shapes(manager, step, "train", train_target, where)
-            items = {
-                "model": ocp.args.StandardRestore(model_target),
-                "progress": ocp.args.JsonRestore(),
-            }
-            if train_target is not None:
-                items["train"] = ocp.args.StandardRestore(train_target)
-            try:
-                restored = manager.restore(step, args=ocp.args.Composite(**items))
-            except Exception as e:  # shapes matched, so an unreadable step is a damaged one
-                raise DamagedCheckpointError(
-                    f"{where}: orbax cannot read it ({type(e).__name__}: "
-                    f"{str(e).splitlines()[0] if str(e) else ''})"
-                ) from None
-        finally:
-            if previous:
-                manager.close()
+            restored = manager.restore(step, args=ocp.args.Composite(**items))
+        except Exception as e:  # shapes matched, so an unreadable step is a damaged one
+            raise DamagedCheckpointError(
+                f"{where}: orbax cannot read it ({type(e).__name__}: "
+                f"{str(e).splitlines()[0] if str(e) else ''})"
+            ) from None
         out = {"step": step, "model": restored["model"], "progress": restored["progress"]}
         if train_target is not None:
             out["train"] = restored["train"]
@@ -626,67 +584,50 @@ class RunCheckpoints:
         A structure or shape mismatch (a checkpoint from another architecture) is re-raised as
         CheckpointError naming the step directory. Every step is verified first (`verify`).
         For "latest", a damaged step is skipped with a warning and the newest intact step
-        restored instead (see the module docstring); a writable store moves the damaged steps
-        to `checkpoint_damaged/`.
+        restored instead (orbax keeps the step before the latest for this, see `_manager`); a
+        writable store moves the damaged steps to `checkpoint_damaged/`.
 
         Raises:
             DamagedCheckpointError: the requested step (or, for "latest", every step) is damaged.
         """
         if which != "latest":
-            return self._restore_step(self.resolve_step(which), False, model_target, train_target)
-        candidates = [(s, False) for s in sorted(self.all_steps(), reverse=True)]
-        prev = self.previous_step()
-        if prev is not None:
-            candidates.append((prev, True))
-            candidates.sort(key=lambda c: (-c[0], c[1]))  # newest first, orbax's copy first
-        if not candidates:
+            return self._restore_step(self.resolve_step(which), model_target, train_target)
+        damaged: list[tuple[int, DamagedCheckpointError]] = sorted(
+            self._damaged_at_open.items(), reverse=True
+        )
+        candidates = sorted(set(self.all_steps()) - set(self._damaged_at_open), reverse=True)
+        if not candidates and not damaged:
             raise CheckpointError(f"{self.run_dir / STEPS_DIR}: holds no checkpoint")
-        damaged: list[tuple[int, bool, DamagedCheckpointError]] = [
-            (s, False, e)
-            for s, e in sorted(self._damaged_at_open.items(), reverse=True)
-            if s > candidates[0][0]
-        ]
-        for step, previous in candidates:
+        for step in candidates:
             try:
-                out = self._restore_step(step, previous, model_target, train_target)
+                out = self._restore_step(step, model_target, train_target)
             except DamagedCheckpointError as e:
-                damaged.append((step, previous, e))
+                damaged.append((step, e))
                 log.warning("checkpoint step %d is damaged: %s", step, e)
                 continue
-            if damaged:
+            newer = sorted((s for s, _ in damaged if s > step), reverse=True)
+            if newer:
                 log.warning(
-                    "%s: restored step %d instead of the damaged latest step %d%s",
+                    "%s: restored step %d instead of the damaged latest step %d",
                     self.run_dir / STEPS_DIR,
                     step,
-                    damaged[0][0],
-                    " (from the snapshot in checkpoint_previous/)" if previous else "",
+                    newer[0],
                 )
-                if not self.read_only and self._writer:
-                    self._set_aside([s for s, prev_copy, _ in damaged if not prev_copy], step)
-                    if previous and step not in self.all_steps():
-                        self._restore_snapshot(step)
+                if self._writer:
+                    self._set_aside(newer)
                     self._manager.reload()
             return out
         raise DamagedCheckpointError(
             f"{self.run_dir / STEPS_DIR}: every checkpoint is damaged ("
-            + "; ".join(str(e) for _, _, e in damaged)
+            + "; ".join(str(e) for _, e in damaged)
             + "); start a new run in another folder"
         )
 
-    def _restore_snapshot(self, step: int) -> None:
-        """Put the `checkpoint_previous/` copy of `step` back among orbax's steps."""
-        _link_tree(self._step_dir(step, True), self._step_dir(step))
-        sums = self._checksum_file(step, True)
-        if sums.is_file():
-            (self.run_dir / CHECKSUMS_DIR).mkdir(exist_ok=True)
-            shutil.copy2(sums, self._checksum_file(step))
-
-    def _set_aside(self, steps: list[int], restored: int) -> None:
-        """Move damaged steps (at or after the restored one) out of orbax's directory."""
+    def _set_aside(self, steps: list[int]) -> None:
+        """Move damaged steps out of orbax's directory (so training can save those epochs
+        again); they are kept in `checkpoint_damaged/` for inspection."""
         dest = self.run_dir / DAMAGED_DIR
         for s in steps:
-            if s < restored:
-                continue
             src = self._step_dir(s)
             if not src.is_dir():
                 continue
