@@ -273,12 +273,35 @@ def test_array_signs_in_the_detector(frames, key, axis):
     assert abs(v_got[axis] - v_ref[axis]) < 0.1 < abs(v_wrong[axis] - v_ref[axis])
     assert abs(v_wrong[axis] + v_got[axis]) < 1e-3  # the mirror image, exactly
     np.testing.assert_allclose(v_got[0], v_ref[0], atol=0.05)
-    # The cube has no geometry to mirror (cube module docstring): it ignores array signs.
-    cfg = CubeConfig.cpu()
+    # The channel-FFT cube has no geometry to mirror (cube module docstring): it ignores
+    # array signs.
+    cfg = CubeConfig.cpu_channel_fft()
     np.testing.assert_array_equal(
         np.asarray(make_cube_fn(_with(calib, conv), cfg)(adc[key])),
         np.asarray(make_cube_fn(calib, cfg)(adc[key])),
     )
+    # The beam input steers with the board's signs: read with them, the mirrored board's beam
+    # magnitudes are much closer to the default board's than read without them.
+    beams = CubeConfig.cpu()
+    groups = [0] if key == "azimuth" else [1, 2, 3]  # the row's beams, or the elevation beams
+
+    def magnitudes(c, a):
+        cube = np.asarray(make_cube_fn(c, beams)(a))[0]
+        return np.abs(cube.reshape(-1, beams.beam_groups, *cube.shape[1:])[:, groups])
+
+    ref = magnitudes(calib, adc["default"])
+    got = magnitudes(_with(calib, conv), adc[key])
+    wrong = magnitudes(calib, adc[key])
+    if key == "azimuth":
+        err, err_wrong = (np.linalg.norm(c - ref) / np.linalg.norm(ref) for c in (got, wrong))
+        assert err < 0.25 < 1.0 < err_wrong  # measured 0.16 and 1.40
+    else:
+        # The sparse 2-D elevation array is not symmetric, so magnitudes are not preserved;
+        # its direction is: the elevation beam of the strongest cells.
+        strongest = np.argsort(ref.max(axis=1).ravel())[-100:]
+        pick = [np.argmax(c, axis=1).ravel()[strongest] for c in (ref, got, wrong)]
+        agree, agree_wrong = np.mean(pick[1] == pick[0]), np.mean(pick[2] == pick[0])
+        assert agree > 0.7 and agree_wrong < agree - 0.2  # measured 0.76 and 0.43
 
 
 def test_written_iq_swap_reads_back_with_conventions_json(tmp_path):

@@ -86,8 +86,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..coloradar.types import Calib, PhaseFrequencyCalib, RadarConventions, Waveform
+from . import beams
 
 WINDOWS = ("rect", "hann", "hamming", "blackman")
+ANGLE_MODES = ("channel_fft", "beams")
 
 # Conventions are static under jit (they change the program, not its inputs): a pytree node
 # without leaves whose aux data is the (hashable, frozen) dataclass itself.
@@ -124,6 +126,18 @@ class CubeConfig:
         range_bins: keep the first R range bins (None: all N = samples per chirp).
         angle_bins: size A of the channel FFT (None: the number of virtual channels, 192);
             larger zero-pads, smaller must divide the channel count (decimated spectrum).
+            Channel-FFT mode only.
+        range_decimation: k >= 1; k adjacent range bins (of the first range_bins) summed
+            coherently into one group after aligning their phase (`beams.range_group_phase`);
+            must divide range_bins.
+        angle_mode: "channel_fft" (the paper's FFT over tx-major channels) or "beams"
+            (`egovel_jax.radar.beams`: TDM-compensated azimuth and elevation beams).
+        azimuth_beams, elevation_beams, azimuth_extent, elevation_extent: the beam grids
+            (direction cosines u_y on [-extent, extent), u_z on [-extent, extent]).
+
+    Output shape (B, range_bins / k * groups, doppler, angle): groups = 1 for the channel FFT
+    and 1 + elevation_beams for beams (channel index = range group * groups + group), angle =
+    angle_bins or azimuth_beams.
     """
 
     range_window: str = "blackman"
@@ -133,6 +147,12 @@ class CubeConfig:
     angle_fftshift: bool = True
     range_bins: int | None = None
     angle_bins: int | None = None
+    range_decimation: int = 1
+    angle_mode: str = "channel_fft"
+    azimuth_beams: int = 64
+    elevation_beams: int = 3
+    azimuth_extent: float = 0.8
+    elevation_extent: float = 1.0 / 3.0
 
     def __post_init__(self):
         for field_name in ("range_window", "doppler_window", "angle_window"):
@@ -147,6 +167,25 @@ class CubeConfig:
                 raise ValueError(
                     f"CubeConfig.{field_name}: expected a positive int or None, found {value!r}"
                 )
+        for field_name in ("range_decimation", "azimuth_beams", "elevation_beams"):
+            value = getattr(self, field_name)
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"CubeConfig.{field_name}: expected an int >= 1, found {value!r}")
+        if self.angle_mode not in ANGLE_MODES:
+            raise ValueError(
+                f"CubeConfig.angle_mode: expected one of {ANGLE_MODES}, found {self.angle_mode!r}"
+            )
+        if not (0 < self.azimuth_extent <= 1 and 0 <= self.elevation_extent <= 1):
+            raise ValueError(
+                "CubeConfig.azimuth_extent must be in (0, 1] and elevation_extent in [0, 1] "
+                f"(direction cosines), found {self.azimuth_extent}, {self.elevation_extent}"
+            )
+
+    @property
+    def beam_groups(self) -> int:
+        """Channel groups per range group: 1 for the channel FFT, 1 + elevation_beams for
+        beams (the azimuth row, then each elevation beam)."""
+        return 1 + self.elevation_beams if self.angle_mode == "beams" else 1
 
     @classmethod
     def paper(cls) -> CubeConfig:
@@ -155,9 +194,17 @@ class CubeConfig:
 
     @classmethod
     def cpu(cls) -> CubeConfig:
-        """The CPU-sized cube, (128, 16, 48): the nearest 128 range bins (7.6 m, where most
-        returns of a handheld or longboard radar lie) and every 4th bin of the 192-point channel
-        FFT; both keep the paper's bin widths."""
+        """The CPU-sized beam input, (128, 16, 64) on the cascade: the whole range in 32 groups
+        of 8 bins (0.47 m, to 15 m) x 4 beam groups (the azimuth row and 3 elevation beams) as
+        channels, 16 Doppler bins, 64 azimuth beams over |u_y| < 0.8 (+-53 deg), TDM phase
+        compensated (`egovel_jax.radar.beams`)."""
+        return cls(range_decimation=8, angle_mode="beams")
+
+    @classmethod
+    def cpu_channel_fft(cls) -> CubeConfig:
+        """The earlier CPU cube, (128, 16, 48): the nearest 128 range bins and every 4th bin of
+        the 192-point channel FFT (which sums TX slots t, t + 3, t + 6, t + 9: kept to compare
+        against, not as a default)."""
         return cls(range_bins=128, angle_bins=48)
 
 
@@ -171,6 +218,9 @@ class CubePrep(NamedTuple):
         doppler_window: (chirp,) float32.
         angle_window: (tx * rx,) float32, over tx-major channels.
         conventions: the board's `RadarConventions` (static under jit: no leaves).
+        range_phase: (range_bins,) complex64 `beams.range_group_phase` (range_decimation > 1).
+        beam_weights: (doppler, tx * rx, groups * azimuth_beams) complex64, TDM compensation
+            and steering (`beams.beam_weights`; beams mode).
     """
 
     calibration: jax.Array
@@ -179,6 +229,8 @@ class CubePrep(NamedTuple):
     doppler_window: jax.Array
     angle_window: jax.Array
     conventions: RadarConventions = RadarConventions()
+    range_phase: jax.Array | None = None
+    beam_weights: jax.Array | None = None
 
 
 def phase_frequency_correction(pf: PhaseFrequencyCalib, waveform: Waveform) -> np.ndarray:
@@ -218,6 +270,11 @@ def _sizes(calib: Calib, config: CubeConfig) -> tuple[int, int, int, int, int, i
     nr = ns if config.range_bins is None else int(config.range_bins)
     if nr > ns:
         raise ValueError(f"CubeConfig.range_bins: at most {ns} (the range FFT size), found {nr}")
+    if nr % config.range_decimation:
+        raise ValueError(
+            f"CubeConfig.range_decimation: must divide the {nr} range bins, found "
+            f"{config.range_decimation}"
+        )
     nv = ntx * nrx
     na = nv if config.angle_bins is None else int(config.angle_bins)
     if na < nv and nv % na:
@@ -255,6 +312,26 @@ def prepare_cube(calib: Calib, config: CubeConfig = CubeConfig()) -> CubePrep:
         doppler_window=jnp.asarray(window(config.doppler_window, nl), jnp.float32),
         angle_window=jnp.asarray(window(config.angle_window, ntx * nrx), jnp.float32),
         conventions=calib.conventions,
+        range_phase=(
+            jnp.asarray(beams.range_group_phase(ns, nr), jnp.complex64)
+            if config.range_decimation > 1
+            else None
+        ),
+        beam_weights=(
+            jnp.asarray(
+                beams.beam_weights(
+                    calib,
+                    config.azimuth_beams,
+                    config.elevation_beams,
+                    config.azimuth_extent,
+                    config.elevation_extent,
+                    config.doppler_fftshift,
+                ),
+                jnp.complex64,
+            )
+            if config.angle_mode == "beams"
+            else None
+        ),
     )
 
 
@@ -314,8 +391,12 @@ def _range_profiles(adc: jax.Array, prep: CubePrep, config: CubeConfig) -> jax.A
     nr = prep.coupling.shape[2]
     fast = prep.calibration * prep.range_window.astype(jnp.complex64)[None, None, :]
     x = _to_complex(adc, prep.conventions) * fast[None, :, :, None, :]
-    spectrum = jnp.fft.fft(x, axis=-1)[..., :nr]
-    return spectrum - prep.coupling[None, :, :, None, :]
+    spectrum = jnp.fft.fft(x, axis=-1)[..., :nr] - prep.coupling[None, :, :, None, :]
+    if config.range_decimation == 1:
+        return spectrum
+    k = config.range_decimation
+    aligned = spectrum * prep.range_phase[None, None, None, None, :]
+    return aligned.reshape(*aligned.shape[:-1], nr // k, k).sum(axis=-1)
 
 
 def _shift_modulation(n: int) -> np.ndarray:
@@ -375,6 +456,21 @@ def _angle_fft(rd: jax.Array, prep: CubePrep, config: CubeConfig) -> jax.Array:
     return jnp.fft.fftshift(out, axes=-1) if roll_after else out
 
 
+def _beams(rd: jax.Array, prep: CubePrep, config: CubeConfig) -> jax.Array:
+    """Beams mode: (B, R, D, V) -> (B, R * groups, D, A) (`egovel_jax.radar.beams`)."""
+    b, nr, nd, _ = rd.shape
+    groups, na = config.beam_groups, config.azimuth_beams
+    out = jnp.einsum("brdv,dvk->brdk", rd, prep.beam_weights)
+    out = out.reshape(b, nr, nd, groups, na).transpose(0, 1, 3, 2, 4)
+    return out.reshape(b, nr * groups, nd, na)
+
+
+def _angle_stage(rd: jax.Array, prep: CubePrep, config: CubeConfig) -> jax.Array:
+    if config.angle_mode == "beams":
+        return _beams(rd, prep, config)
+    return _angle_fft(rd, prep, config)
+
+
 def _per_step(fn, adc: jax.Array, frames_per_step: int | None) -> jax.Array:
     """Apply a batched stage `fn` to `adc` in chunks of `frames_per_step` frames (lax.map).
 
@@ -415,7 +511,7 @@ def adc_to_cube(
     """
     _check_adc(adc.shape, adc.dtype, prep)
     return _per_step(
-        lambda x: _angle_fft(_range_doppler(x, prep, config), prep, config), adc, frames_per_step
+        lambda x: _angle_stage(_range_doppler(x, prep, config), prep, config), adc, frames_per_step
     )
 
 
@@ -506,6 +602,11 @@ def adc_to_cube_numpy(adc: np.ndarray, prep: CubePrep, config: CubeConfig = Cube
     x = x * (cal * rwin[None, None, :])[None, :, :, None, :]
     spec = np.fft.fft(x, axis=-1)[..., :nr]
     spec = spec - coupling[None, :, :, None, :]
+    k = config.range_decimation
+    if k > 1:
+        spec = spec * np.asarray(prep.range_phase)
+        spec = spec.reshape(*spec.shape[:-1], nr // k, k).sum(axis=-1)
+        nr //= k
     spec = spec * dwin[None, None, None, :, None]
     spec = np.fft.fft(spec, axis=3)
     if conv.doppler_sign == -1:
@@ -517,6 +618,12 @@ def adc_to_cube_numpy(adc: np.ndarray, prep: CubePrep, config: CubeConfig = Cube
     rd = spec.reshape(b, nv, nl, nr).transpose(0, 3, 2, 1)  # (B, range, doppler, channel)
     if conv.doppler_sign == -1:
         rd = rd * tdm_rephase(ntx, nrx, nl, config.doppler_fftshift)[None, None]
+    if config.angle_mode == "beams":
+        weights = np.asarray(prep.beam_weights)
+        g, a = config.beam_groups, config.azimuth_beams
+        out = np.stack([rd[:, :, d] @ weights[d] for d in range(nl)], axis=2)  # (B, R, D, G*A)
+        out = out.reshape(b, nr, nl, g, a).transpose(0, 1, 3, 2, 4).reshape(b, nr * g, nl, a)
+        return out.astype(np.complex64)
     rd = rd * awin[None, None, None, :]
     na = nv if config.angle_bins is None else int(config.angle_bins)
     cube = np.fft.fft(rd, n=max(na, nv), axis=-1)
