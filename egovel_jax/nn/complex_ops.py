@@ -69,6 +69,23 @@ def log_compress(z: jax.Array, floor: float, scale: float = 1.0) -> jax.Array:
     return z * (scale * gain).astype(z.dtype)
 
 
+def frame_normalise(cube: jax.Array, tiny: float = 1e-30) -> jax.Array:
+    """Divide each frame by its RMS magnitude: `S[b] / sqrt(mean_{r,d,a} |S[b, r, d, a]|^2)`.
+
+    cube: (batch, channels, doppler, angle) complex. The RMS of a radar frame is carried by its
+    strong returns, which scale exactly with the ADC level and the receiver gain (the noise floor
+    does not: below a few LSB the ADC's quantisation sets it), so the result does not depend on
+    either; one scale per frame keeps the relative level of the channels (the range falloff).
+    Idempotent (a normalised frame passes unchanged). The scale is a statistic of the input,
+    not a function to differentiate: its gradient is stopped. All-zero frames (padding) stay
+    zero.
+    """
+    power = jnp.square(cube.real) + jnp.square(cube.imag)
+    rms = jnp.sqrt(jnp.mean(power.reshape(cube.shape[0], -1), axis=-1))
+    rms = jax.lax.stop_gradient(jnp.maximum(rms, jnp.asarray(tiny, rms.dtype)))
+    return cube / rms.astype(cube.dtype)[:, None, None, None]
+
+
 def crelu(z: jax.Array) -> jax.Array:
     """CReLU (Trabelsi et al. 2018): `ReLU(re z) + j ReLU(im z)`."""
     return to_complex(jax.nn.relu(z.real), jax.nn.relu(z.imag))

@@ -25,6 +25,7 @@ from typing import Any
 from .complex_ops import PADDING_MODES
 
 INPUT_COMPRESSIONS = ("log", "none")
+INPUT_NORMALISATIONS = ("frame", "dataset")
 
 
 def _tuple2(name: str, value: Any) -> tuple[int, int]:
@@ -63,8 +64,14 @@ class ModelConfig:
             linear cube the network fits the few strong reflectors of each training frame and
             does not generalise (see the README's training notes); the compression is a fixed,
             phase-preserving gain per cell, so the architecture is otherwise unchanged.
-        compression_floor, compression_scale: `log_compress`'s floor (in normalised input units;
-            the cube is scaled to a peak of 1 per range bin, its median cell is ~0.01) and scale.
+        input_normalisation: "frame" (default) divides each frame by its own RMS magnitude
+            (`complex_ops.frame_normalise`), so predictions do not depend on
+            the ADC level or receiver gain of the board; "dataset" keeps only the dataset's
+            fixed per-range scale (the training split's peak), as the paper's min-max
+            normalisation does (checkpoints written before this option read as "dataset").
+        compression_floor, compression_scale: `log_compress`'s floor (in normalised input units:
+            1 is the frame's RMS under "frame" (its median cell is ~0.6); under "dataset" the median cell is
+            ~0.01) and scale.
         head_init_scale: the heads' linear layers start with weights of std
             `head_init_scale / sqrt(fan_in)`, so the first predictions stay near the biases
             (the flattened magnitudes they read are all positive, and a unit-variance start puts
@@ -94,7 +101,8 @@ class ModelConfig:
     cov_diag_eps: float = 1e-3
     cov_offdiag_bound: float = 5.0
     input_compression: str = "log"
-    compression_floor: float = 1e-2
+    input_normalisation: str = "frame"
+    compression_floor: float = 0.5
     compression_scale: float = 0.5
     head_init_scale: float = 0.1
     mean_bias_init: float = 0.5
@@ -139,6 +147,11 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.input_compression must be one of {INPUT_COMPRESSIONS}, got "
                 f"{self.input_compression!r}"
+            )
+        if self.input_normalisation not in INPUT_NORMALISATIONS:
+            raise ValueError(
+                f"ModelConfig.input_normalisation must be one of {INPUT_NORMALISATIONS}, got "
+                f"{self.input_normalisation!r}"
             )
         if not (self.compression_floor > 0 and self.compression_scale > 0):
             raise ValueError(
@@ -213,6 +226,9 @@ class ModelConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown ModelConfig fields {unknown}; known: {sorted(known)}")
+        if "input_normalisation" not in d:  # written before the option: the dataset scale
+            d = {**d, "input_normalisation": "dataset", "compression_floor": d.get(
+                "compression_floor", 1e-2)}  # fmt: skip
         return cls(**d)
 
 

@@ -95,6 +95,8 @@ class CVRDCNet(nnx.Module):
     ) -> jax.Array:
         """Feature extractor output, complex (batch, D, A, extractor_channels)."""
         self.check_input(cube)
+        if self.config.input_normalisation == "frame":
+            cube = cops.frame_normalise(cube)
         if self.config.input_compression == "log":
             cube = cops.log_compress(
                 cube, self.config.compression_floor, self.config.compression_scale

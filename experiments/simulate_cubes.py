@@ -1,0 +1,70 @@
+"""Simulate a cube-only training set: `python -m experiments.simulate_cubes --out PATH.h5`.
+
+Thin CLI over `egovel_jax.cube_dataset`: `--train-frames` (default 20,000, the paper's scale)
+and `--val-frames` frames in sequences of `--duration` s, each with its own randomised simulator
+(ADC level, noise floor, SNR, antenna pattern, scene density, multipath, calibration, IMU grade
+and mounting). A killed run keeps its finished sequences; run it again to continue.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from pathlib import Path
+
+from .common import run_reporting_errors
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulateCubesArgs:
+    out: Path
+    train_frames: int = 20_000
+    val_frames: int = 2_000
+    duration: float = 40.0
+    seed: int = 0
+    workers: int | None = None
+    force: bool = False
+    progress: bool = True
+
+
+def parse_args(argv: list[str] | None = None) -> SimulateCubesArgs:
+    p = argparse.ArgumentParser(prog="python -m experiments.simulate_cubes", description=__doc__)
+    p.add_argument("--out", type=Path, required=True, help="the .h5 file to write")
+    p.add_argument("--train-frames", type=int, default=20_000, help="training frames (20000)")
+    p.add_argument("--val-frames", type=int, default=2_000, help="validation frames (2000)")
+    p.add_argument("--duration", type=float, default=40.0, help="seconds per sequence (40)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the plan (worlds, simulators)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    a = p.parse_args(argv)
+    if a.train_frames < 1 or a.val_frames < 0:
+        p.error(f"--train-frames >= 1 and --val-frames >= 0, got {a.train_frames}, {a.val_frames}")
+    if not a.duration > 0:
+        p.error(f"--duration must be > 0 s, got {a.duration}")
+    return SimulateCubesArgs(a.out, a.train_frames, a.val_frames, a.duration, a.seed, a.workers,
+                             a.force, a.progress)  # fmt: skip
+
+
+def run(args: SimulateCubesArgs) -> None:
+    from egovel_jax.cube_dataset import simulate_cube_dataset, training_plan
+
+    if args.out.exists() and not args.force:
+        print(f"{args.out}: exists, reused (pass --force to rebuild)")
+        return
+    plan = training_plan(args.train_frames, args.val_frames, args.duration, args.seed)
+    path = simulate_cube_dataset(
+        args.out, plan, workers=args.workers, overwrite=args.force, progress=args.progress
+    )
+    print(f"{path}: {len(plan)} sequences, {path.stat().st_size / 1e9:.2f} GB")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    return run_reporting_errors(lambda: run(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
