@@ -256,6 +256,24 @@ def measurement_jacobian(params: FilterParams, state: NavState, gyro: Array) -> 
     return jax.jacfwd(lambda dx: measurement_model(params, inject_error(state, dx), gyro))(dx0)
 
 
+def _measurement_and_jacobian(params: FilterParams, state: NavState, gyro: Array):
+    """h(x) and H = [R_IR^T R^T [v]x, R_IR^T R^T, R_IR^T [p_IR]x, 0] in closed form, (3,), (3, 12).
+
+    The same values as `measurement_model` and `measurement_jacobian` (to rounding), from one
+    rotation matrix: inside the scan every autodiff lane and every quaternion rotation is one
+    more small kernel per update, which on XLA:CPU costs more than the arithmetic.
+    """
+    A = _t(_mm(so3.quat_to_matrix(state.q_WI), params.R_imu_radar))  # R_IR^T R_WI^T
+    R_IR_t = _t(params.R_imu_radar)
+    w_I = gyro - state.b_g
+    z = _mv(A, state.v_W) + _mv(R_IR_t, jnp.cross(w_I, params.p_imu_radar))
+    zero = jnp.zeros_like(A)
+    H = jnp.concatenate(
+        [_mm(A, so3.skew(state.v_W)), A, _mm(R_IR_t, so3.skew(params.p_imu_radar)), zero], axis=-1
+    )
+    return z, H
+
+
 def measurement_covariance(params: FilterParams, network_cov: Array) -> Array:
     """R_k = (1 - alpha) R_fixed + alpha s Sigma_k (alpha = network_cov_weight)."""
     alpha = params.network_cov_weight
@@ -278,7 +296,7 @@ def _propagate_nominal(params: FilterParams, state: NavState, gyro, accel, dt):
     a = accel - state.b_a[None, :]
     half = so3.exp_quat(0.5 * w * dt[:, None])  # Exp(w dt / 2)
     dq = so3.multiply(half, half)  # Exp(w dt)
-    q_rel = jax.lax.associative_scan(so3.multiply, dq)  # dq_0 (x) ... (x) dq_k
+    q_rel = _prefix_products(dq)  # dq_0 (x) ... (x) dq_k
     q_end = so3.normalize(so3.multiply(state.q_WI[None, :], q_rel))
     q_start = jnp.concatenate([state.q_WI[None, :], q_end[:-1]], axis=0)
     R_mid = so3.quat_to_matrix(so3.multiply(q_start, half))
@@ -289,6 +307,35 @@ def _propagate_nominal(params: FilterParams, state: NavState, gyro, accel, dt):
     dp = v_start * dt[:, None] + 0.5 * acc_W * (dt * dt)[:, None]
     p_end = state.p_W[None, :] + jnp.cumsum(dp, axis=0)
     return q_end, v_end, p_end, R_mid, f_W
+
+
+def _prefix_products(dq: Array) -> Array:
+    """Running products dq_0 (x) ... (x) dq_k, (K, 4), by doubling (Hillis-Steele).
+
+    After the pass with shift d, entry k holds the product of the (up to) 2d increments ending
+    at k. Each pass is one fused kernel (log2 K of them); `lax.associative_scan` needs about
+    three times as many, and on XLA:CPU the kernel count, not the arithmetic, is the cost.
+    Shifting in the identity is exact (1 q = q in floating point).
+    """
+    k = dq.shape[0]
+    identity = so3.identity_quat(dq.dtype)
+    d = 1
+    while d < k:
+        earlier = jnp.concatenate([jnp.broadcast_to(identity, (d, 4)), dq[:-d]], axis=0)
+        dq = jax.lax.optimization_barrier(so3.multiply(earlier, dq))
+        d *= 2
+    return dq
+
+
+def _running_sum(x: Array) -> Array:
+    """cumsum over the K steps, (K, 3), as one product with a lower-triangular matrix of ones.
+
+    XLA:CPU lowers `jnp.cumsum` to reduce-windows and fusions around them (four kernels); the
+    K x K product (K ~ 40) is one kernel and its arithmetic is negligible.
+    """
+    k = x.shape[0]
+    lower = jnp.tril(jnp.ones((k, k), dtype=x.dtype))
+    return _mm(lower, x)
 
 
 def _transition_rows(R_mid: Array, f_W: Array, dt: Array) -> Array:
@@ -336,10 +383,15 @@ def _transform(P: Array, N6: Array) -> Array:
 
 
 def _add_rows(P: Array, X: Array, Z: Array) -> Array:
-    """P + E X + (E X)^T + E Z E^T for X (.., 6, 12) and Z (.., 6, 6)."""
-    lead = [(0, 0)] * (X.ndim - 2)
-    EX = jnp.pad(X, lead + [(0, 6), (0, 0)])
-    return P + EX + _t(EX) + jnp.pad(Z, lead + [(0, 6), (0, 6)])
+    """P + E X + (E X)^T + E Z E^T for X (.., 6, 12) and Z (.., 6, 6).
+
+    Assembled from its four 6x6 blocks: zero-padding X (the obvious form) costs XLA:CPU one
+    more kernel per step of the covariance scan, and this sum is bit-identical to it.
+    """
+    X_l, X_r = X[..., :, :6], X[..., :, 6:]
+    top = jnp.concatenate([P[..., :6, :6] + X_l + _t(X_l) + Z, P[..., :6, 6:] + X_r], axis=-1)
+    bottom = jnp.concatenate([P[..., 6:, :6] + _t(X_r), P[..., 6:, 6:]], axis=-1)
+    return jnp.concatenate([top, bottom], axis=-2)
 
 
 def _propagate_covariance(P0: Array, N6: Array, Qd: Array) -> tuple[Array, Array]:
@@ -413,8 +465,7 @@ def _radar_update(params: FilterParams, state: NavState, P: Array, source: Sourc
     z_finite = jnp.all(jnp.isfinite(z))
     valid = valid & z_finite & (cov_finite | (alpha == 0))
 
-    predicted = measurement_model(params, state, gyro)
-    H = measurement_jacobian(params, state, gyro)
+    predicted, H = _measurement_and_jacobian(params, state, gyro)
     R_nom = _sym(measurement_covariance(params, cov_safe))
     d = jnp.sqrt(source.noise_scale)
     R_k = R_nom * (d[:, None] * d[None, :])
@@ -461,7 +512,7 @@ def _radar_update(params: FilterParams, state: NavState, P: Array, source: Sourc
         lambda new, old: jnp.where(applied, new, old), state_new, state
     )
 
-    H_post = measurement_jacobian(params, state_new, gyro)
+    velocity, H_post = _measurement_and_jacobian(params, state_new, gyro)
     log_lik = -0.5 * (nis_r + logdet + 3.0 * math.log(2.0 * math.pi))
     info = _UpdateInfo(
         predicted=predicted,
@@ -473,7 +524,7 @@ def _radar_update(params: FilterParams, state: NavState, P: Array, source: Sourc
         invalid=~valid,
         rejected=rejected | (use & jnp.any(trusted) & ~pd_r),
         log_likelihood=jnp.where(applied, log_lik, jnp.zeros_like(log_lik)),
-        velocity=measurement_model(params, state_new, gyro),
+        velocity=velocity,
         velocity_cov=_sym(_mm(_mm(H_post, P_new), _t(H_post))),
         robust_weight=weight,
         source=source_new,
@@ -482,6 +533,43 @@ def _radar_update(params: FilterParams, state: NavState, P: Array, source: Sourc
 
 
 # --- the filter ---------------------------------------------------------------------------------
+
+
+class _Packing:
+    """The scan's per-interval outputs as one array per dtype, and back.
+
+    A `lax.scan` writes each of its stacked outputs into its result with one kernel per
+    iteration; the filter's ~35 output arrays per interval then cost more than its update on
+    XLA:CPU. Packed, the outputs of an interval are one float and one bool array (and the
+    per-step ones one float array). `pack` records the layout while the scan body is traced,
+    `unpack` reads it after the scan; the values are unchanged (a concatenation and slices).
+    """
+
+    def __init__(self, lead: int):
+        self.lead = lead  # leading axes kept (1 for the per-step outputs of an interval)
+        self.layout = None
+
+    def pack(self, tree):
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        lead = leaves[0].shape[: self.lead]
+        dtypes = list(dict.fromkeys(x.dtype for x in leaves))
+        self.layout = (treedef, [(x.shape[self.lead :], x.dtype) for x in leaves], dtypes)
+        return tuple(
+            jnp.concatenate([x.reshape(lead + (-1,)) for x in leaves if x.dtype == d], axis=-1)
+            for d in dtypes
+        )
+
+    def unpack(self, packed):
+        treedef, shapes, dtypes = self.layout
+        offsets = dict.fromkeys(dtypes, 0)
+        leaves = []
+        for shape, dtype in shapes:
+            block = packed[dtypes.index(dtype)]
+            start, size = offsets[dtype], math.prod(shape)
+            offsets[dtype] = start + size
+            leaves.append(block[..., start : start + size].reshape(block.shape[:-1] + shape))
+        return jax.tree_util.tree_unflatten(treedef, leaves)
+
 
 
 def _check_arguments(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> None:
@@ -560,6 +648,7 @@ def run_filter(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> 
 
     def interval(carry, xs):
         state, P, source = carry
+        source = source_packing.unpack(source)
         gyro, accel, dt, frame = xs
         q_end, v_end, p_end, R_mid, f_W = _propagate_nominal(params, state, gyro, accel, dt)
         N6 = _transition_rows(R_mid, f_W, dt)
@@ -568,18 +657,24 @@ def run_filter(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> 
         P = _sym(P)  # rounding makes the propagated P drift from symmetry; undo it per interval
         state = NavState(q_WI=q_end[-1], v_W=v_end[-1], p_W=p_end[-1], b_g=state.b_g, b_a=state.b_a)
         state, P, source, info = _radar_update(params, state, P, source, frame)
-        return (state, P, source), ((q_end, v_end, p_end, P_diag), info, state, P)
+        per_step = per_step_packing.pack((q_end, v_end, p_end, P_diag))
+        source = source_packing.pack(source)
+        return (state, P, source), (per_step, per_interval_packing.pack((info, state, P)))
 
-    (state_f, P_f, source_f), (slots, info, radar_state, radar_P) = jax.lax.scan(
+    per_step_packing, per_interval_packing = _Packing(lead=1), _Packing(lead=0)
+    source_packing = _Packing(lead=0)  # the carried source state too: ~9 fewer copies per interval
+    (state_f, P_f, source_f), (slots, per_interval) = jax.lax.scan(
         # Under reverse-mode autodiff, recompute each interval's forward pass in the backward
         # pass instead of storing its ~250 intermediate arrays per interval: each stored array
         # costs a copy per step of the scan, which made the gradient twice as slow (and memory
         # would grow with the sequence). The forward pass is unchanged.
         jax.checkpoint(interval, policy=jax.checkpoint_policies.nothing_saveable),
-        (init.state, init.P, source0),
+        (init.state, init.P, source_packing.pack(source0)),
         (gyro_slots, accel_slots, dt_slots, frames),
     )
-    q_s, v_s, p_s, Pd_s = slots
+    source_f = source_packing.unpack(source_f)
+    q_s, v_s, p_s, Pd_s = per_step_packing.unpack(slots)
+    info, radar_state, radar_P = per_interval_packing.unpack(per_interval)
     k = dt_slots.shape[1]
     # Biases during interval j are the posterior biases of interval j - 1 (the initial ones for
     # j = 0); `radar_state` is still per interval here.
