@@ -1,4 +1,4 @@
-"""Training under faults (DESIGN 6, 11): a SIGKILL mid-epoch, damaged checkpoints, an
+"""Training under faults (docs/design.md §6, §11): a SIGKILL mid-epoch, damaged checkpoints, an
 unwritable output folder and a full disk.
 
 The kill test runs a small training script (a tiny CV-RDCNet on `train.synthetic_source`) as a
@@ -10,6 +10,7 @@ metrics JSONL (timing fields aside) and the parameters to equal those of an unin
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -202,6 +203,10 @@ def _copy_run(src: Path, dst: Path) -> Path:
     return dst
 
 
+def _tree_state(root: Path):
+    return sorted((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*"))
+
+
 @pytest.mark.parametrize("kind", list(DAMAGE))
 def test_damaged_latest_checkpoint_falls_back_to_the_previous_with_a_warning(
     kind, runs, tmp_path, caplog
@@ -211,8 +216,9 @@ def test_damaged_latest_checkpoint_falls_back_to_the_previous_with_a_warning(
     steps_dir = run / ckpt.STEPS_DIR
     best = max(r["epoch"] for r in _metrics(run) if r["best"])
     kept = sorted(int(p.name) for p in steps_dir.iterdir())
-    assert kept == sorted({best, EPOCHS})  # orbax keeps the latest and the best
+    assert kept == sorted({best, EPOCHS - 1, EPOCHS})  # orbax keeps the two latest and the best
     damage(steps_dir / str(EPOCHS))
+    before = _tree_state(run)
     _, params, batch_stats = T.abstract_model(MODEL.with_input_shape((4, 8, 8)))
     with caplog.at_level(logging.WARNING, logger="egovel_jax.checkpoint"):
         with ckpt.RunCheckpoints(run, read_only=True) as store:
@@ -222,16 +228,13 @@ def test_damaged_latest_checkpoint_falls_back_to_the_previous_with_a_warning(
     assert out["step"] == EPOCHS - 1
     assert f"checkpoint step {EPOCHS} is damaged" in caplog.text
     assert re.search(why, caplog.text), caplog.text
-    assert (
-        f"restored step {EPOCHS - 1} instead of the damaged latest step {EPOCHS} (from the "
-        "snapshot in checkpoint_previous/)" in caplog.text
-    )
-    # The fallback is the real epoch-3 state: its history is the run's first three epochs.
+    assert f"restored step {EPOCHS - 1} instead of the damaged latest step {EPOCHS}" in caplog.text
+    # The fallback is the real epoch-2 state: its history is the run's first two epochs.
     history = [{k: v for k, v in r.items() if k not in TIMING} for r in out["progress"]["history"]]
     assert history == _metrics(runs.uninterrupted)[: EPOCHS - 1]
-    # Read-only: nothing moved. "best" is refused when it is the damaged step, or when the
-    # damage hides which step is best (orbax could not even read the step's metrics).
-    assert (steps_dir / str(EPOCHS)).is_dir()
+    # Read-only: nothing moved or written. "best" is refused when it is the damaged step, or
+    # when the damage hides which step is best (orbax could not even read the step's metrics).
+    assert _tree_state(run) == before
     if best == EPOCHS or kind == "empty_every_file":
         with pytest.raises(
             ckpt.DamagedCheckpointError,
@@ -244,7 +247,7 @@ def test_damaged_latest_checkpoint_falls_back_to_the_previous_with_a_warning(
 
 def test_every_checkpoint_damaged_is_an_error(runs, tmp_path):
     run = _copy_run(runs.uninterrupted, tmp_path / "run")
-    for step in (*(run / ckpt.STEPS_DIR).iterdir(), run / ckpt.PREVIOUS_DIR / str(EPOCHS - 1)):
+    for step in (run / ckpt.STEPS_DIR).iterdir():
         _damage_flip_one_bit(step)
     with pytest.raises(ckpt.DamagedCheckpointError, match=r"every checkpoint is damaged"):
         T.load_trained_model(run, which="latest")
@@ -275,21 +278,34 @@ def _no_training(*args, **kwargs):
     raise AssertionError("a training step ran although the output folder is unusable")
 
 
-def _unwritable(kind: str, tmp_path: Path) -> Path:
+def _unwritable(kind: str, tmp_path: Path, monkeypatch) -> Path:
+    """An output path whose folder cannot be created.
+
+    "read_only_parent": the parent is mode 0o500. Root ignores permission bits (and the CI runs
+    as root), so there the kernel's answer to a non-root user, EACCES from mkdir(2) in that
+    parent, is given by `os.mkdir` itself; as any other user the chmod alone refuses it.
+    """
     if kind == "under_a_regular_file":
         (tmp_path / "not_a_folder").write_text("x")
         return tmp_path / "not_a_folder" / "run"
-    if os.geteuid() == 0:
-        pytest.skip("root ignores permission bits; 'under_a_regular_file' covers this case")
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
+    if os.geteuid() == 0:
+        real_mkdir = os.mkdir
+
+        def mkdir(path, *args, **kwargs):
+            if Path(path).parent == locked:
+                raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+            return real_mkdir(path, *args, **kwargs)
+
+        monkeypatch.setattr(os, "mkdir", mkdir)
     return locked / "run"
 
 
 @pytest.mark.parametrize("kind", ["under_a_regular_file", "read_only_parent"])
 def test_unwritable_output_folder_is_reported_before_training(kind, tmp_path, monkeypatch):
-    out = _unwritable(kind, tmp_path)
+    out = _unwritable(kind, tmp_path, monkeypatch)
     monkeypatch.setattr(T, "train_step", _no_training)
     try:
         with pytest.raises(
@@ -300,6 +316,7 @@ def test_unwritable_output_folder_is_reported_before_training(kind, tmp_path, mo
             ckpt.OutputDirError, match=rf"{re.escape(str(out))}: cannot create the output"
         ):
             ckpt.RunCheckpoints(out)
+        assert not out.exists()
     finally:
         if kind == "read_only_parent":
             out.parent.chmod(0o700)
