@@ -1,22 +1,34 @@
 """The optimised filter (two-level scan, structured Phi, rematerialised covariance step) against
-the straightforward NumPy per-step reference on the same inputs (DESIGN 7, 10; issue 7).
+the straightforward NumPy per-step reference on the same inputs (docs/design.md §7, §10), and
+the discrete model both implement against derivations that share no code or formula with them.
 
 `egovel_jax.ekf.reference.run_filter_reference` runs one Python iteration per IMU step with dense
 12x12 matrices in float64; `run_filter` in float32 must agree with it to float32 tolerance, one
 sequence and a vmapped batch of padded sequences alike, and its gradient (whose backward pass
 recomputes each covariance step) must equal finite differences of the reference and the plain,
 not rematerialised autodiff of the changed scan.
+
+What the reference comparison proves, and what it does not: the reference types the same
+discrete equations again (Phi = I + F dt, Qd = G Qc G^T dt, the closed-form H), so agreement
+shows that the optimised scan computes those equations, not that they are the right ones. That
+is checked here separately: Phi and Qd against the exact discretisation (Van Loan, a matrix
+exponential by `scipy.linalg.expm`) of the continuous error-state model written from the
+kinematics, and H against central differences of a measurement function written with
+`scipy.spatial.transform.Rotation` (no `so3`, no `inject_error`). Accuracy against the truth of
+a simulated trajectory is `tests/test_ekf_trajectory.py`'s.
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
+from scipy.spatial.transform import Rotation
 from test_ekf_trajectory import NOISE, filter_params, radar_readings, simulate
 
 from egovel_jax import ekf
 from egovel_jax.ekf import filter as filter_module
-from egovel_jax.ekf.reference import run_filter_reference
+from egovel_jax.ekf.reference import measurement_jacobian_closed_form, run_filter_reference
 
 STEPS = 88  # one interval shape for every sequence here: one compilation per function
 
@@ -213,3 +225,119 @@ def test_rematerialised_covariance_step_has_the_plain_gradient(rng):
     assert len(new) == len(plain) and any(np.abs(np.asarray(g)).max() > 0 for g in new[1:])
     for a, b in zip(new, plain, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-12)
+
+
+# --- the discrete model against independent derivations ---------------------------------------
+
+
+def _continuous_error_model(R, f_W, s_g, s_a, s_bg, s_ba):
+    """F and G Qc G^T of the continuous-time error state [dtheta, dv, db_g, db_a], written from
+    the kinematics (world-frame attitude error, R_true = Exp(dtheta) R; true biases b + db):
+
+        d/dt dtheta = -R db_g - R n_g          (the gyro error, rotated to W)
+        d/dt dv     = dtheta x (R a) - R db_a - R n_a = -[R a]x dtheta - R db_a - R n_a
+        d/dt db_g   = n_bg,   d/dt db_a = n_ba
+
+    with white noises of densities s_g, s_a, s_bg, s_ba (per axis).
+    """
+    F = np.zeros((12, 12))
+    F[0:3, 6:9] = -R
+    F[3:6, 0:3] = np.array([np.cross(e, f_W) for e in np.eye(3)]).T  # column j: e_j x f_W
+    F[3:6, 9:12] = -R
+    G = scipy.linalg.block_diag(R, R, np.eye(3), np.eye(3))
+    Qc = np.diag(np.concatenate([s_g, s_a, s_bg, s_ba]) ** 2)
+    return F, G @ Qc @ G.T
+
+
+def _van_loan(F, GQG, dt):
+    """Exact Phi = expm(F dt) and Qd = int_0^dt expm(F s) GQG expm(F s)^T ds (Van Loan 1978)."""
+    n = F.shape[0]
+    M = np.block([[-F, GQG], [np.zeros((n, n)), F.T]]) * dt
+    E = scipy.linalg.expm(M)
+    Phi = E[n:, n:].T
+    return Phi, Phi @ E[:n, n:]
+
+
+def test_transition_and_process_noise_are_the_first_order_van_loan_discretisation(rng, x64):
+    """The filter's Phi, Qd and one covariance step against the exact discretisation of the
+    continuous model. Their errors, relative to the size of the step's change (Phi - I, and Qd in
+    correlation units: D^-1 (Qd - Qd_exact) D^-1 with D^2 = diag(Qd_exact)), are O(dt): they
+    shrink 10-fold when dt does. A wrong sign, block or rotation (R^T for R) leaves an O(1)
+    relative error, which does not shrink."""
+    s_g, s_a = np.array([9e-5, 2e-4, 5e-5]), np.array([1e-3, 3e-3, 2e-3])  # anisotropic
+    s_bg, s_ba = np.array([1e-5, 3e-5, 2e-5]), np.array([1e-4, 2e-4, 5e-4])
+    params = _params()._replace(
+        gyro_noise_density=jnp.asarray(s_g),
+        accel_noise_density=jnp.asarray(s_a),
+        gyro_bias_random_walk=jnp.asarray(s_bg),
+        accel_bias_random_walk=jnp.asarray(s_ba),
+    )
+    A = rng.normal(size=(12, 12))
+    P0 = A @ A.T * 1e-3 + np.eye(12) * 1e-4
+    for k in range(3):
+        R = Rotation.random(random_state=k).as_matrix()
+        f_W = rng.normal(size=3) * 4.0 + np.array([0.0, 0.0, 9.81])
+        F, GQG = _continuous_error_model(R, f_W, s_g, s_a, s_bg, s_ba)
+        errors = []
+        for dt in (2e-2, 2e-3):
+            Rb, fb, dtb = jnp.asarray(R[None]), jnp.asarray(f_W[None]), jnp.asarray([dt])
+            N6 = filter_module._transition_rows(Rb, fb, dtb)
+            Qd = np.asarray(filter_module._process_noise(params, Rb, dtb))[0]
+            P1 = np.asarray(filter_module._transform(jnp.asarray(P0)[None], N6))[0] + Qd
+            Phi = np.eye(12)
+            Phi[:6] += np.asarray(N6)[0]
+            Phi_x, Qd_x = _van_loan(F, GQG, dt)
+            P1_x = Phi_x @ P0 @ Phi_x.T + Qd_x
+            d = 1.0 / np.sqrt(np.diag(Qd_x))
+            errors.append(
+                [
+                    np.abs(Phi - Phi_x).max() / np.abs(Phi_x - np.eye(12)).max(),
+                    np.abs(d[:, None] * (Qd - Qd_x) * d[None, :]).max(),
+                    np.abs(P1 - P1_x).max() / np.abs(P1_x - P0).max(),
+                ]
+            )
+        coarse, fine = np.asarray(errors)
+        assert np.all(fine < 5e-3), fine  # small at 500 Hz ...
+        np.testing.assert_allclose(coarse / fine, 10.0, rtol=0.1)  # ... and first order in dt
+
+
+def _measurement_scipy(q_WI, v_W, b_g, gyro, R_IR, p_IR, dx):
+    """z = R_IR^T (R_true^T v_true + (gyro - b_g_true) x p_IR) at the state x (+) dx, with
+    R_true = Exp(dtheta) R_WI (world-frame error), written with scipy's rotations."""
+    R_true = Rotation.from_rotvec(dx[0:3]) * Rotation.from_quat(q_WI)
+    w = gyro - (b_g + dx[6:9])
+    return R_IR.T @ (R_true.inv().apply(v_W + dx[3:6]) + np.cross(w, p_IR))
+
+
+def test_measurement_jacobian_matches_differences_of_an_independent_model(rng, x64):
+    params = _params()
+    R_IR, p_IR = np.asarray(params.R_imu_radar), np.asarray(params.p_imu_radar)
+    for k in range(4):
+        q = Rotation.random(random_state=10 + k).as_quat()  # scipy: scalar-last, as NavState
+        v, b_g, gyro = rng.normal(size=3) * 3.0, rng.normal(size=3) * 0.01, rng.normal(size=3)
+        state = ekf.NavState(
+            q_WI=jnp.asarray(q),
+            v_W=jnp.asarray(v),
+            p_W=jnp.zeros(3),
+            b_g=jnp.asarray(b_g),
+            b_a=jnp.zeros(3),
+        )
+        h = 1e-6
+        H_fd = np.stack(
+            [
+                (
+                    _measurement_scipy(q, v, b_g, gyro, R_IR, p_IR, h * e)
+                    - _measurement_scipy(q, v, b_g, gyro, R_IR, p_IR, -h * e)
+                )
+                / (2 * h)
+                for e in np.eye(12)
+            ],
+            axis=1,
+        )
+        z = np.asarray(ekf.measurement_model(params, state, jnp.asarray(gyro)))
+        np.testing.assert_allclose(z, _measurement_scipy(q, v, b_g, gyro, R_IR, p_IR, np.zeros(12)))
+        H = np.asarray(ekf.measurement_jacobian(params, state, jnp.asarray(gyro)))
+        np.testing.assert_allclose(H, H_fd, atol=1e-8)
+        R_WI = Rotation.from_quat(q).as_matrix()
+        H_ref = measurement_jacobian_closed_form(R_WI, v, R_IR, p_IR)  # what the reference uses
+        np.testing.assert_allclose(H_ref, H_fd, atol=1e-8)
