@@ -28,19 +28,27 @@ lint: $(STAMP)
 
 SIM_DIR ?= data/sim
 DATASET ?= $(SIM_DIR)/dataset.h5
+CUBES ?= $(SIM_DIR)/cubes.h5
+TRAIN_FRAMES ?= 20000
 
-# The default simulated set (paper's train/val/test sequences) and the training HDF5 built from
-# it. Both reuse what exists; delete the folder (or pass --force to the commands) to regenerate.
+# The default simulated set (the paper's train/val/test sequences as ADC files) and its frame
+# HDF5 (validation frames fit the sources' noise models), then the training set: $(TRAIN_FRAMES)
+# frames of network input simulated straight into HDF5, one randomised simulator per sequence
+# (about 11 GB and 55 min on 2 cores for 20,000 + 2,000 frames). All reuse what exists; delete
+# the files (or pass --force to the commands) to regenerate. A stopped cube build continues.
 data: $(STAMP)
 	$(PY) -m experiments.simulate --default-set --out $(SIM_DIR)
 	$(PY) -m experiments.build_dataset --root $(SIM_DIR) --out $(DATASET)
+	$(PY) -m experiments.simulate_cubes --out $(CUBES) --train-frames $(TRAIN_FRAMES)
 
 RUN_DIR ?= runs/$(CONFIG)
 
 # Trains (or continues, after a kill) the run in $(RUN_DIR); CONFIG=paper for the paper's sizes.
 train: $(STAMP)
+	@test -f $(CUBES) || { echo "$(CUBES) missing: run 'make data' first"; exit 2; }
 	@test -f $(DATASET) || { echo "$(DATASET) missing: run 'make data' first"; exit 2; }
-	$(PY) -m experiments.train --config $(CONFIG) --data $(DATASET) --out $(RUN_DIR) --resume
+	$(PY) -m experiments.train --config $(CONFIG) --data $(CUBES) --calibration-data $(DATASET) \
+		--out $(RUN_DIR) --resume
 
 SEQ ?= outdoor0
 OUT ?= results

@@ -168,6 +168,16 @@ def _simulate_part(job) -> tuple[int, int]:
     return index, n
 
 
+def _interleaved(jobs: list) -> list:
+    """Jobs ordered so that each split's sequences spread evenly through the run (validation
+    not all last): a build stopped early holds both splits in proportion."""
+    position = {}
+    for split in SPLITS:
+        mine = [j for j in jobs if j[1].split == split]
+        position.update({j[0]: (i + 0.5) / len(mine) for i, j in enumerate(mine)})
+    return sorted(jobs, key=lambda j: position[j[0]])
+
+
 def _run_jobs(jobs, workers: int, bar) -> None:
     if workers <= 1:
         for job in jobs:
@@ -223,14 +233,41 @@ def simulate_cube_dataset(
     parts.mkdir(parents=True, exist_ok=True)
     _check_free_space(out_path, plan, cube_config)
     jobs = [(k, p, parts / f"{k:05d}.h5", cube_config, batch) for k, p in enumerate(plan)]
+    jobs = _interleaved(jobs)
     workers = min(workers or min(2, os.cpu_count() or 1), len(jobs))
     from .sim import SequenceSimulator
 
     total = sum(SequenceSimulator.frame_count(p.config) for p in plan)
     with tqdm(total=total, desc="simulating cubes", unit="frame", disable=not progress) as bar:
         _run_jobs(jobs, workers, bar)
-    _assemble(out_path, plan, [j[2] for j in jobs], cube_config, progress)
+    _assemble(out_path, plan, [parts / f"{k:05d}.h5" for k in range(len(plan))], cube_config,
+              progress)  # fmt: skip
     shutil.rmtree(parts)
+    return out_path
+
+
+def assemble_finished(
+    out_path: str | os.PathLike,
+    plan: Sequence[SequencePlan],
+    *,
+    cube_config: CubeConfig = CubeConfig.cpu(),
+    progress: bool = True,
+) -> Path:
+    """Assemble the sequences of `plan` whose parts are complete into `out_path` (a smaller
+    training set from a build that was stopped, or is still running); the parts are kept, so
+    the build can go on later."""
+    out_path = Path(out_path)
+    parts = out_path.with_name(out_path.name + ".parts")
+    done = []
+    for k, entry in enumerate(plan):
+        part = parts / f"{k:05d}.h5"
+        if part.exists():
+            with h5py.File(part, "r") as f:
+                if f.attrs.get("complete", False):
+                    done.append((entry, part))
+    if not any(entry.split == "train" for entry, _ in done):
+        raise DatasetError(f"{parts}: no finished training sequence to assemble")
+    _assemble(out_path, [e for e, _ in done], [p for _, p in done], cube_config, progress)
     return out_path
 
 

@@ -39,6 +39,10 @@ from .radar import CubeConfig
 # --- configuration ------------------------------------------------------------------------
 
 
+LOSSES = ("nll", "beta_nll")
+SELECTIONS = ("loss", "mae")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings (paper: Adam, lr 1e-2, batch 128, 150 epochs, early stopping).
@@ -58,6 +62,18 @@ class TrainConfig:
             wavelength, while the velocity is in the phase *progressions* over chirps and channels
             inside each bin, which the rotation keeps. It stops the network from memorising the
             phase pattern of the few training scenes. Drawn on the device from the step's key.
+            It also removes the fixed sign pattern the range window puts between adjacent bins
+            of every real cube, so training and evaluation inputs differ in distribution (batch
+            statistics included): kept for comparison, off in the presets.
+        augment_global_phase: multiply each training frame by one random phase `exp(j phi)`.
+            A scatterer's reflectivity phase is arbitrary, so every frame's global phase is;
+            the label is invariant and the relative phases between cells (and the range
+            window's pattern) are kept, so the input distribution does not shift.
+        loss: "nll" (the paper's) or "beta_nll" (`nn.loss.beta_nll`, weight `beta`).
+        beta: beta-NLL's exponent (0 is the NLL, 1 gives the mean a squared-error gradient).
+        selection: the validation figure that picks the best checkpoint and drives early
+            stopping: "loss" (the training loss on validation) or "mae" (the sum of the per-axis
+            MAE in m/s). Both are recorded every epoch either way.
         mean_warmup_epochs: for this many first epochs the mean head is fitted by squared error
             and the covariance head by the NLL of the *detached* mean,
             `|v - mu|^2 + NLL(sg(mu), L)`; afterwards the paper's NLL trains both. Why: with
@@ -77,6 +93,10 @@ class TrainConfig:
     grad_clip_norm: float | None = None
     augment_range_phase: bool = False
     mean_warmup_epochs: int = 0
+    augment_global_phase: bool = False
+    loss: str = "nll"
+    beta: float = 0.5
+    selection: str = "loss"
 
     def __post_init__(self):
         if int(self.mean_warmup_epochs) < 0:
@@ -90,6 +110,14 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate}")
         if self.lambda1 < 0 or self.min_delta < 0:
             raise ValueError("TrainConfig.lambda1 and min_delta must be >= 0")
+        if self.loss not in LOSSES:
+            raise ValueError(f"TrainConfig.loss must be one of {LOSSES}, got {self.loss!r}")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"TrainConfig.beta must be in [0, 1], got {self.beta}")
+        if self.selection not in SELECTIONS:
+            raise ValueError(
+                f"TrainConfig.selection must be one of {SELECTIONS}, got {self.selection!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -139,22 +167,25 @@ class RunConfig:
 
 CONFIGS: dict[str, RunConfig] = {
     "paper": RunConfig("paper", PAPER, TrainConfig(batch_size=128, learning_rate=1e-2)),
-    # Smaller batches give more steps per epoch on a small simulated set. The paper's lr 1e-2
-    # diverged there (validation MAE grew to 6-12 m/s within 5 epochs while Sigma inflated);
-    # 1e-3 with the gradient norm clipped at 1 trains stably. 720 training frames from 16 short
-    # runs are memorised within a few epochs, hence the label-preserving phase augmentation;
-    # the mean warm-up keeps the NLL's Sigma from stalling the mean (see TrainConfig).
+    # The CPU preset (docs/training.md): lr 1e-3 with the gradient norm clipped at 1 (the
+    # paper's 1e-2 diverged on the simulated set), the mean warm-up and beta-NLL so that the
+    # NLL's Sigma cannot stall the mean, global-phase augmentation (label- and
+    # distribution-preserving), checkpoints picked on validation MAE. Sized for the 20,000-frame
+    # cube set (`make data`): an epoch is 625 steps.
     "cpu": RunConfig(
         "cpu",
         CPU,
         TrainConfig(
             batch_size=32,
             learning_rate=1e-3,
-            epochs=16,
-            patience=5,
+            epochs=8,
+            patience=3,
             grad_clip_norm=1.0,
-            augment_range_phase=True,
-            mean_warmup_epochs=4,
+            augment_global_phase=True,
+            mean_warmup_epochs=1,
+            loss="beta_nll",
+            beta=0.5,
+            selection="mae",
         ),
         CubeConfig.cpu(),
     ),

@@ -64,7 +64,7 @@ from .inference import (  # noqa: F401  (re-exported: `egovel_jax.train` keeps t
     predict,
 )
 from .nn.config import ModelConfig
-from .nn.loss import gaussian_nll, weighted_mean
+from .nn.loss import beta_nll, gaussian_nll, weighted_mean
 from .nn.model import CVRDCNet
 from .parallel import (  # noqa: F401  (re-exported)
     data_mesh,
@@ -275,6 +275,8 @@ class StepConfig(NamedTuple):
     grad_clip_norm: float | None
     augment_range_phase: bool = False
     mean_warmup: bool = False  # this step uses the warm-up loss (TrainConfig.mean_warmup_epochs)
+    augment_global_phase: bool = False
+    beta: float = 0.0  # beta-NLL's exponent; 0 is the paper's NLL
 
     @classmethod
     def of(cls, config: TrainConfig | StepConfig) -> StepConfig:
@@ -286,6 +288,8 @@ class StepConfig(NamedTuple):
             float(config.regulariser_eps),
             None if config.grad_clip_norm is None else float(config.grad_clip_norm),
             bool(config.augment_range_phase),
+            augment_global_phase=bool(config.augment_global_phase),
+            beta=float(config.beta) if config.loss == "beta_nll" else 0.0,
         )
 
 
@@ -297,6 +301,13 @@ def random_range_phase(key: jax.Array, cube: jax.Array) -> jax.Array:
     phi = jax.random.uniform(key, cube.shape[:2], jnp.float32, 0.0, 2.0 * jnp.pi)
     rotation = jax.lax.complex(jnp.cos(phi), jnp.sin(phi)).astype(cube.dtype)
     return cube * rotation[:, :, None, None]
+
+
+def random_global_phase(key: jax.Array, cube: jax.Array) -> jax.Array:
+    """`cube[b] * exp(j phi_b)`, phi ~ U[0, 2 pi) per frame (`TrainConfig.augment_global_phase`)."""
+    phi = jax.random.uniform(key, cube.shape[:1], jnp.float32, 0.0, 2.0 * jnp.pi)
+    rotation = jax.lax.complex(jnp.cos(phi), jnp.sin(phi)).astype(cube.dtype)
+    return cube * rotation[:, None, None, None]
 
 
 def make_optimizer(config: TrainConfig | StepConfig) -> optax.GradientTransformation:
@@ -333,9 +344,10 @@ def _loss_and_stats(graphdef, config: StepConfig, params, batch_stats, cube, vel
             eps=config.regulariser_eps,
         )
     else:
-        per_frame = gaussian_nll(
-            mean, chol, velocity, lambda1=config.lambda1, eps=config.regulariser_eps
-        )
+        per_frame = beta_nll(
+            mean, chol, velocity, beta=config.beta, lambda1=config.lambda1,
+            eps=config.regulariser_eps,
+        )  # fmt: skip
     new_stats = nnx.to_pure_dict(nnx.state(model, nnx.BatchStat))
     return weighted_mean(per_frame, weight), new_stats
 
@@ -357,6 +369,9 @@ def train_step_fn(
     if config.augment_range_phase:
         key, augment_key = jax.random.split(key)
         cube = random_range_phase(augment_key, cube)
+    if config.augment_global_phase:
+        key, augment_key = jax.random.split(key)
+        cube = random_global_phase(augment_key, cube)
 
     def loss_fn(params):
         return _loss_and_stats(
@@ -757,10 +772,11 @@ def train(
             val = evaluate(
                 current, source, "val", batch_size=tc.batch_size, train_config=tc, mesh=mesh
             )
+            selected = val.loss if tc.selection == "loss" else float(np.sum(val.mae))
             stopping, improved = update_early_stopping(
                 stopping,
                 epoch,
-                val.loss,
+                selected,
                 patience=tc.patience,
                 min_delta=tc.min_delta,
                 min_epochs=tc.mean_warmup_epochs,
@@ -774,6 +790,8 @@ def train(
                 "val_nll": val.nll,
                 "val_mae": val.mae.tolist(),
                 "val_rmse": val.rmse.tolist(),
+                "selection": tc.selection,
+                "selection_value": selected,
                 "best": bool(improved),
                 "train_seconds": train_time,
                 "train_samples_per_s": n_train / train_time,
@@ -790,7 +808,7 @@ def train(
                     "history": history,
                     "seed": int(seed),
                 },
-                val_loss=val.loss,
+                val_loss=selected,  # what "best" means for retention (TrainConfig.selection)
             )
             if writer:
                 _write_metrics(run_dir, history)

@@ -26,6 +26,7 @@ class SimulateCubesArgs:
     workers: int | None = None
     force: bool = False
     progress: bool = True
+    assemble_finished: bool = False
 
 
 def parse_args(argv: list[str] | None = None) -> SimulateCubesArgs:
@@ -38,22 +39,32 @@ def parse_args(argv: list[str] | None = None) -> SimulateCubesArgs:
     p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    p.add_argument(
+        "--assemble-finished",
+        action="store_true",
+        help="write --out from the sequences finished so far (a stopped or running build's "
+        "parts; they are kept, so the build can go on)",
+    )
     a = p.parse_args(argv)
     if a.train_frames < 1 or a.val_frames < 0:
         p.error(f"--train-frames >= 1 and --val-frames >= 0, got {a.train_frames}, {a.val_frames}")
     if not a.duration > 0:
         p.error(f"--duration must be > 0 s, got {a.duration}")
     return SimulateCubesArgs(a.out, a.train_frames, a.val_frames, a.duration, a.seed, a.workers,
-                             a.force, a.progress)  # fmt: skip
+                             a.force, a.progress, a.assemble_finished)  # fmt: skip
 
 
 def run(args: SimulateCubesArgs) -> None:
-    from egovel_jax.cube_dataset import simulate_cube_dataset, training_plan
+    from egovel_jax.cube_dataset import assemble_finished, simulate_cube_dataset, training_plan
 
+    plan = training_plan(args.train_frames, args.val_frames, args.duration, args.seed)
+    if args.assemble_finished:
+        path = assemble_finished(args.out, plan, progress=args.progress)
+        print(f"{path}: the finished sequences, {path.stat().st_size / 1e9:.2f} GB")
+        return
     if args.out.exists() and not args.force:
         print(f"{args.out}: exists, reused (pass --force to rebuild)")
         return
-    plan = training_plan(args.train_frames, args.val_frames, args.duration, args.seed)
     path = simulate_cube_dataset(
         args.out, plan, workers=args.workers, overwrite=args.force, progress=args.progress
     )

@@ -1,7 +1,11 @@
 """Train CV-RDCNet: `python -m experiments.train --config cpu|paper --data PATH.h5 --out DIR`.
 
-Thin CLI over `egovel_jax.train.train` (DESIGN 6). `--resume` continues a killed run from its
-latest checkpoint in DIR; `--epochs` overrides the preset's maximum (e.g. to extend a run).
+Thin CLI over `egovel_jax.train.train` (docs/design.md §6). `--data` is a cube-only set
+(`experiments.simulate_cubes`, what `make train` uses) or an ADC frame set
+(`experiments.build_dataset`). `--resume` continues a killed run from its latest checkpoint in
+DIR; `--epochs` overrides the preset's maximum. After training, the sources' noise models are
+fitted on the validation split of `--calibration-data` (an ADC frame set: the classical
+Doppler LSQ needs raw frames; default `--data` when that is one) into DIR/source_noise.json.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ class TrainArgs:
     epochs: int | None = None
     seed: int = 0
     progress: bool = True
+    calibration_data: Path | None = None
 
 
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
@@ -36,21 +41,39 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
     p.add_argument("--epochs", type=int, default=None, help="maximum epochs (default: preset's)")
     p.add_argument("--seed", type=int, default=0, help="initialisation/dropout/data-order seed")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    p.add_argument(
+        "--calibration-data",
+        type=Path,
+        default=None,
+        help="ADC frame dataset whose validation split fits source_noise.json (default: --data)",
+    )
     a = p.parse_args(argv)
     if a.epochs is not None and a.epochs < 1:
         p.error(f"--epochs must be >= 1, got {a.epochs}")
-    return TrainArgs(a.config, a.data, a.out, a.resume, a.epochs, a.seed, a.progress)
+    return TrainArgs(
+        a.config, a.data, a.out, a.resume, a.epochs, a.seed, a.progress, a.calibration_data
+    )
 
 
 def run(args: TrainArgs) -> None:
     if not args.data.exists():
         raise FileNotFoundError(f"--data {args.data}: not found (build it with `make data`)")
 
+    from egovel_jax.cube_dataset import CubeDataset, is_cube_dataset
     from egovel_jax.dataset import open_dataset
     from egovel_jax.train import get_config, train
 
     run_config = get_config(args.config)
-    source = open_dataset(args.data, cube_config=run_config.cube)
+    cube_only = is_cube_dataset(args.data)
+    calibration = args.calibration_data or (None if cube_only else args.data)
+    if calibration is not None and not calibration.exists():
+        raise FileNotFoundError(f"--calibration-data {calibration}: not found (`make data`)")
+    if calibration is not None and is_cube_dataset(calibration):
+        raise ValueError(
+            f"--calibration-data {calibration}: a cube-only set; the source-noise fit needs an "
+            "ADC frame dataset (experiments.build_dataset)"
+        )
+    source = CubeDataset(args.data) if cube_only else open_dataset(args.data, run_config.cube)
     result = train(
         run_config,
         source,
@@ -64,12 +87,20 @@ def run(args: TrainArgs) -> None:
     # The sources' noise models on the validation split, stored with the run (fusion reads it).
     from egovel_jax.source_noise import calibrate_from_dataset
 
-    calibrate_from_dataset(args.data, args.out, progress=args.progress)
+    if calibration is None:
+        print(
+            f"warning: {args.data} is cube-only and no --calibration-data was given: the run has "
+            f"no source_noise.json; fit it with `python -m experiments.calibrate_sources "
+            f"--data FRAMES.h5 --checkpoint {args.out}`"
+        )
+    else:
+        calibrate_from_dataset(calibration, args.out, progress=args.progress)
     best = next((r for r in result.history if r["epoch"] == result.best_epoch), None)
     print(
         f"run {result.run_dir}: {result.epochs_completed} epochs"
         f"{' (early stop)' if result.stopped_early else ''}, best epoch {result.best_epoch}, "
-        f"val loss {result.best_val_loss:.4f}"
+        f"best validation {result.history[0]['selection'] if result.history else 'loss'} "
+        f"{result.best_val_loss:.4f}"
         + (f", val MAE x/y/z {', '.join(f'{v:.3f}' for v in best['val_mae'])} m/s" if best else "")
     )
 

@@ -13,7 +13,7 @@ from jax.test_util import check_grads
 
 from egovel_jax.dataset import NormStats
 from egovel_jax.nn.head import cholesky_from_raw, covariance_from_cholesky, denormalise_cholesky
-from egovel_jax.nn.loss import forward_substitution, gaussian_nll, gaussian_nll_terms
+from egovel_jax.nn.loss import beta_nll, forward_substitution, gaussian_nll, gaussian_nll_terms
 
 
 def test_cholesky_structure(rng):
@@ -138,3 +138,28 @@ def test_physical_nll_is_normalised_nll_plus_log_jacobian(rng, x64):
         )
     )
     np.testing.assert_allclose(nll_p, nll_n + np.log(span).sum(), rtol=1e-12)
+
+
+def test_beta_nll_is_the_nll_at_zero_and_weights_frames_by_their_variance(rng, x64):
+    mean = jnp.asarray(rng.normal(size=(4, 3)))
+    target = jnp.asarray(rng.normal(size=(4, 3)))
+    chol = cholesky_from_raw(jnp.asarray(rng.normal(size=(4, 6))))
+    nll = gaussian_nll(mean, chol, target, lambda1=1e-3)
+    np.testing.assert_allclose(beta_nll(mean, chol, target, beta=0.0, lambda1=1e-3), nll)
+    det = np.linalg.det(np.asarray(covariance_from_cholesky(chol)))
+    np.testing.assert_allclose(
+        beta_nll(mean, chol, target, beta=0.7, lambda1=1e-3), det ** (0.7 / 3) * nll, rtol=1e-10
+    )
+
+
+@pytest.mark.parametrize("sigma", [0.01, 1.0, 30.0])
+def test_beta_one_gives_the_mean_the_squared_error_gradient(rng, x64, sigma):
+    """For Sigma = sigma^2 I: d/dmu [sg(sigma^2) NLL] = -(v - mu), whatever sigma (Seitzer et
+    al.'s motivation); the NLL's own gradient is that divided by sigma^2."""
+    mean = jnp.asarray(rng.normal(size=(3,)))
+    target = jnp.asarray(rng.normal(size=(3,)))
+    chol = sigma * jnp.eye(3)
+    g = jax.grad(lambda m: beta_nll(m, chol, target, beta=1.0, lambda1=0.0))(mean)
+    np.testing.assert_allclose(g, -(target - mean), rtol=1e-10)
+    g0 = jax.grad(lambda m: beta_nll(m, chol, target, beta=0.0, lambda1=0.0))(mean)
+    np.testing.assert_allclose(g0, -(target - mean) / sigma**2, rtol=1e-10)

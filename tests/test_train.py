@@ -275,6 +275,23 @@ def test_resume_after_kill_continues_and_matches(source, uninterrupted, tmp_path
     assert longer.epochs_completed == 5 and counting.train_batches_seen == 9
 
 
+def test_checkpoints_selected_on_validation_mae_with_beta_nll(source, tmp_path):
+    """selection="mae": the best epoch is the one of the lowest summed validation MAE (not of
+    the lowest loss), it is the retained best checkpoint, and beta-NLL with global-phase
+    augmentation trains (finite, recorded)."""
+    train_config = T.TrainConfig(**{**TINY.train.to_dict(), "selection": "mae",
+                                    "loss": "beta_nll", "augment_global_phase": True})  # fmt: skip
+    run = T.RunConfig(TINY.name, TINY.model, train_config)
+    r = T.train(run, source, tmp_path / "mae", seed=0, progress=False)
+    maes = [sum(h["val_mae"]) for h in r.history]
+    assert all(h["selection"] == "mae" for h in r.history)
+    np.testing.assert_allclose([h["selection_value"] for h in r.history], maes)
+    assert r.best_epoch == int(np.argmin(maes)) + 1
+    assert all(np.isfinite(h["train_loss"]) for h in r.history)
+    best = T.load_trained_model(tmp_path / "mae", which="best")
+    assert best is not None and r.best_val_loss == min(maes)
+
+
 def test_early_stopping_rule():
     state = T.EarlyStopping()
     seen = []

@@ -27,7 +27,7 @@ from .layers import (
     ParamInit,
     SpatialAttention,
 )
-from .loss import NllTerms, gaussian_nll, gaussian_nll_terms, weighted_mean
+from .loss import NllTerms, beta_nll, gaussian_nll, gaussian_nll_terms, weighted_mean
 from .model import CVRDCNet, analytic_flops, count_parameters
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
     "covariance_from_cholesky",
     "crelu",
     "denormalise_cholesky",
+    "beta_nll",
     "gaussian_nll",
     "gaussian_nll_terms",
     "safe_abs",

@@ -84,6 +84,30 @@ def gaussian_nll(
     return gaussian_nll_terms(mean, chol, target, lambda1=lambda1, eps=eps).total
 
 
+def beta_nll(
+    mean: jax.Array,
+    chol: jax.Array,
+    target: jax.Array,
+    *,
+    beta: float,
+    lambda1: float,
+    eps: float = 1e-6,
+) -> jax.Array:
+    """beta-NLL (Seitzer et al., ICLR 2022) for a full covariance: `sg(|Sigma|^(beta / 3)) * NLL`.
+
+    The NLL's gradient on the mean is `Sigma^-1 r`: frames the network is unsure of barely
+    train the mean, and the NLL can settle at a large Sigma with a poor mean. Weighting each
+    frame by its (stopped) geometric-mean variance to the power beta interpolates between the
+    NLL (beta = 0) and, for an isotropic Sigma, a mean gradient equal to the squared error's
+    (beta = 1). The paper's loss is beta = 0.
+    """
+    nll = gaussian_nll(mean, chol, target, lambda1=lambda1, eps=eps)
+    if beta == 0.0:
+        return nll
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    return jax.lax.stop_gradient(jnp.exp(beta * log_det / 3.0)) * nll
+
+
 def weighted_mean(values: jax.Array, weight: jax.Array) -> jax.Array:
     """`sum w v / sum w` over the batch: padded frames of a short final batch carry w = 0."""
     weight = weight.astype(values.dtype)
