@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -134,6 +135,51 @@ def test_network_in_fusion_sees_the_training_input(pipeline):
         ref_mean, ref_cov = T.predict(model, ds.cubes(rows), batch_size=8)
     np.testing.assert_allclose(mean, ref_mean, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(cov, ref_cov, rtol=1e-3, atol=1e-7)
+
+
+def _softplus(x):
+    return np.log1p(np.exp(x))
+
+
+def test_predict_maps_the_head_to_physical_units_by_the_stored_min_max(pipeline):
+    """`predict`'s un-normalisation against what min-max normalisation means, not a copy of its
+    formula. With the heads' weights zeroed the network outputs its biases on every frame: a mean
+    bias of 0 must come out as the training labels' minimum and 1 as their maximum (read from
+    norm_stats.json as JSON), and a covariance bias whose L_n is known in closed form
+    (cholesky_from_raw: L = diag(softplus(d) + eps) U, U unit lower, U_ij = b tanh(u_ij / b)) as
+    Sigma_ij = span_i span_j Sigma_n,ij, the covariance of v = v_min + span v_n."""
+    _, _, root = pipeline
+    model = T.load_trained_model(root / "run")
+    stored = json.loads((root / "run" / "norm_stats.json").read_text())
+    vmin = np.asarray(stored["velocity_min"], np.float64)
+    vmax = np.asarray(stored["velocity_max"], np.float64)
+    with dataset.open_dataset(root / "ds.h5", cube_config=TINY.cube) as ds:
+        train_v = ds.velocity[ds.split_rows["train"]]
+        cubes = ds.cubes(ds.split_rows["test"][:5])
+    np.testing.assert_allclose(vmin, train_v.min(0), atol=1e-6)  # the training split's extremes
+    np.testing.assert_allclose(vmax, train_v.max(0), atol=1e-5)
+    d, u = np.array([0.3, -1.2, 2.0]), np.array([0.7, -0.4, 1.5])
+    cfg = model.config
+    lower = np.eye(3)
+    lower[1, 0], lower[2, 0], lower[2, 1] = cfg.cov_offdiag_bound * np.tanh(
+        u / cfg.cov_offdiag_bound
+    )
+    L_n = np.diag(_softplus(d) + cfg.cov_diag_eps) @ lower
+    span = vmax - vmin
+    expected_cov = np.outer(span, span) * (L_n @ L_n.T)
+    for mean_bias, expected_mean in ((0.0, vmin), (1.0, vmax)):
+        params = jax.tree.map(np.asarray, model.params)
+        params["mean_linear"] = {
+            "w": np.zeros_like(params["mean_linear"]["w"]),
+            "b": np.full(3, mean_bias, np.float32),
+        }
+        params["cov_linear"] = {
+            "w": np.zeros_like(params["cov_linear"]["w"]),
+            "b": np.concatenate([d, u]).astype(np.float32),
+        }
+        mean, cov = T.predict(model._replace(params=params), cubes, batch_size=8)
+        np.testing.assert_allclose(mean, np.broadcast_to(expected_mean, mean.shape), atol=1e-5)
+        np.testing.assert_allclose(cov, np.broadcast_to(expected_cov, cov.shape), rtol=1e-4)
 
 
 def test_classical_methods_are_accurate_against_the_simulator_truth(pipeline):
