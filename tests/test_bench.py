@@ -144,7 +144,7 @@ def test_filter_bench_compares_the_same_filter(results, tmp_path):
 def test_cube_bench_matches_numpy(results, tmp_path):
     r = _check_json(tmp_path, "cube", results["cube"])
     (row,) = r["results"]
-    assert row["cube_shape"] == [128, 16, 48] and row["batch"] == 1
+    assert row["cube_shape"] == [128, 16, 64] and row["batch"] == 1
     assert row["max_abs_diff_over_max"] < 1e-5 and row["speedup"] > 0
     with pytest.raises(ValueError, match="sizes"):
         bench_cube.run(sizes=("huge",))
