@@ -120,8 +120,8 @@ def write_report(results: dict, path: str | Path) -> str:
         )
     add("")
 
-    # --- summary against DESIGN 10 ------------------------------------------------------------
-    add("## DESIGN 10 targets")
+    # --- summary against the targets (docs/design.md §10) ---------------------------------------
+    add("## Targets (docs/design.md §10)")
     add("")
     add("| target | measured | met |")
     add("|---|---|---|")

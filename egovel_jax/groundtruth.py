@@ -1,4 +1,4 @@
-"""Ground-truth kinematics of any rig sensor from the base poses (DESIGN 5).
+"""Ground-truth kinematics of any rig sensor from the base poses (docs/design.md §5).
 
 The Coloradar ground truth is T_world_base at about 10 Hz (lidar SLAM). The learning target is
 the cascade radar's linear velocity in the radar frame at radar timestamps:
@@ -249,7 +249,7 @@ def sensor_kinematics(
 
     `v_world_sensor = v_wb + R_wb (omega_b x p_bs)`, `v_sensor = R_bs^T (R_wb^T v_wb +
     omega_b x p_bs)`, `omega_sensor = R_bs^T omega_b`, `R_world_sensor = R_wb R_bs`,
-    `p_world_sensor = p_wb + R_wb p_bs` (DESIGN 5).
+    `p_world_sensor = p_wb + R_wb p_bs` (docs/design.md §5).
 
     Args:
         groundtruth: the poses, or an already fitted `BaseTrajectory` (fit once, query for the
@@ -290,7 +290,7 @@ def radar_velocity(
 ) -> np.ndarray:
     """The network's target: the radar's linear velocity in the radar frame, (N, 3) m/s.
 
-    `v_r = R_br^T (R_wb^T v_wb + omega_b x p_br)` at the radar `timestamps` (DESIGN 5);
+    `v_r = R_br^T (R_wb^T v_wb + omega_b x p_br)` at the radar `timestamps` (docs/design.md §5);
     keyword arguments as `sensor_kinematics`.
     """
     return sensor_kinematics(groundtruth, T_base_cascade, timestamps, **kwargs).v_sensor

@@ -27,7 +27,7 @@ def require_checkpoint(run_dir: Path) -> None:
 
 
 def ensure_sequence(name: str) -> None:
-    """Simulate a known sequence that is neither real nor simulated yet (DESIGN 3 order)."""
+    """Simulate a known sequence that is neither real nor simulated yet (docs/design.md §3)."""
     try:
         coloradar.resolve_sequence(name)
     except FileNotFoundError:
@@ -41,7 +41,7 @@ def ensure_sequence(name: str) -> None:
 
 
 def run_reporting_errors(fn: Callable[[], object]) -> int:
-    """Run `fn`; bad input is one `error: ...` line on stderr and exit code 2 (DESIGN 11).
+    """Run `fn`; bad input is one `error: ...` line on stderr and exit code 2 (docs/design.md §11).
 
     Bad input is what the package raises for it: an unknown sequence name, a missing or
     unreadable file or folder (`OSError`: FileNotFoundError, PermissionError, h5py's errors, a

@@ -31,7 +31,7 @@ from .common import (
 )
 
 TEST_SEQUENCES = PAPER_SPLITS["test"]
-#: Paper Table II, CV-RDCNet + EKF (v_m), MAE (x, y, z) m/s on real Coloradar (DESIGN 8).
+#: Paper Table II, CV-RDCNet + EKF (v_m), MAE (x, y, z) m/s on real Coloradar (docs/design.md §8).
 PAPER_MAE = {
     "outdoors_run0": (0.1023, 0.0749, 0.0382),
     "longboard_run2": (0.1676, 0.3370, 0.0744),

@@ -1,4 +1,4 @@
-"""Write simulated Coloradar sequences (the embedded default data, DESIGN 9).
+"""Write simulated Coloradar sequences (the embedded default data, docs/design.md §9).
 
     python -m experiments.simulate --seq longboard2 [--duration S] [--seed N] [--out DIR] [--force]
     python -m experiments.simulate --default-set [--duration-scale X] [--workers N] [--out DIR]

@@ -188,8 +188,8 @@ def test_report_renders_every_section(results, tmp_path):
     }
     text = report.write_report(suite, tmp_path / "BENCHMARKS.md")
     assert (tmp_path / "BENCHMARKS.md").read_text() == text
-    for heading in ("DESIGN 10 targets", "Before / after", "Filter", "Radar cube", "Network",
-                    "Simulator", "`make demo`", "Failed benchmarks"):  # fmt: skip
+    for heading in ("Targets (docs/design.md §10)", "Before / after", "Filter", "Radar cube",
+                    "Network", "Simulator", "`make demo`", "Failed benchmarks"):  # fmt: skip
         assert f"## {heading}" in text, heading
     assert "shared with other jobs" in text  # the load went above the core count
     assert "Not measured yet" in text  # no demo figure is made up

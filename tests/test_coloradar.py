@@ -76,7 +76,7 @@ def test_transform_matrix_matches_scipy(rng):
 
 
 def test_waveform_derived_quantities_match_the_board():
-    # DESIGN 3: the waveform reproduces the Coloradar paper's cascade numbers.
+    # docs/design.md §3: the waveform reproduces the Coloradar paper's cascade numbers.
     wf = cr.Waveform(16, 12, 256, 16, 8e6, 77e9, 5e-6, 3e-6, 35e-6, 79e12)
     assert wf.chirp_period == pytest.approx(40e-6)
     assert wf.range_resolution == pytest.approx(0.0593, abs=2e-4)

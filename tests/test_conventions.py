@@ -102,7 +102,7 @@ def test_calib_reads_conventions_when_present(tmp_path, caplog):
     assert not (tmp_path / CONVENTIONS).exists()  # default conventions: no file
     with caplog.at_level("INFO", logger="egovel_jax.coloradar"):
         assert read_calib(tmp_path).conventions == RadarConventions()
-    assert "DESIGN 3 default" in caplog.text
+    assert "the default conventions (docs/conventions.md)" in caplog.text
     c = RadarConventions(array_phase_sign=-1)
     write_calib(tmp_path, dataclasses.replace(calib, conventions=c))
     assert read_conventions(tmp_path / CONVENTIONS) == c

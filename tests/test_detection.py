@@ -1,7 +1,7 @@
-"""CFAR point cloud with Doppler (egovel_jax.radar.detection; DESIGN 3, 8; issue 6).
+"""CFAR point cloud with Doppler (egovel_jax.radar.detection; docs/design.md §3, §8; issue 6).
 
-ADC frames are synthesised here from DESIGN 3's signal formula (TDM: TX m of loop l starts at
-(l * 12 + m) Tc; r at the chirp start), independently of the simulator.
+ADC frames are synthesised here from the signal formula of docs/design.md §3 (TDM: TX m of loop l
+starts at (l * 12 + m) Tc; r at the chirp start), independently of the simulator.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ def unit(az_deg, el_deg):
 
 
 def synth_frame(targets, noise_std=1.0, rng=None):
-    """DESIGN 3 signal of point scatterers + complex white noise, (tx, rx, chirp, sample).
+    """The signal (docs/design.md §3) of point scatterers + complex white noise, (tx, rx, chirp,
+    sample).
 
     targets: (range m, radial velocity m/s, unit direction, amplitude) each. On virtual element
     (m, q), loop l, sample n: `a exp(j (2 pi S tau n / fs + 2 pi f0 tau + (2 pi / lambda)
@@ -141,8 +142,8 @@ def test_int16_frame_and_batch_agree_with_complex_single_frame(detector, rng):
 
 
 def test_per_channel_gain_phase_and_frequency_errors_are_calibrated_out(rng):
-    """Channel errors as the board has them (DESIGN 3): the raw samples carry P[tx, rx] and a
-    frequency offset F[tx, rx] (FFT bins); the calibration file undoes them."""
+    """Channel errors as the board has them (docs/design.md §4, step 2): the raw samples carry
+    P[tx, rx] and a frequency offset F[tx, rx] (FFT bins); the calibration file undoes them."""
     phase = rng.uniform(0.5, 2.0, (NTX, NRX)) * np.exp(1j * rng.uniform(0, 2 * np.pi, (NTX, NRX)))
     freq = rng.normal(0.0, 0.5, (NTX, NRX))
     calib = ti_cascade_calib(phase_calibration=phase, frequency_calibration=freq)

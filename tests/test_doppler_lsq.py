@@ -1,4 +1,4 @@
-"""REVE-style Doppler RANSAC + LSQ ego-velocity (egovel_jax.baselines.doppler_lsq; DESIGN 8).
+"""REVE-style Doppler RANSAC + LSQ ego-velocity (`baselines.doppler_lsq`; docs/design.md §8).
 
 Points are simulated directly: static scatterers obey `v_r = -u . v` (receding positive),
 moving ones add their own radial speed.

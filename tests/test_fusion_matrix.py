@@ -1,4 +1,4 @@
-"""Fusion never hurts (DESIGN 10, 12): a matrix of data the project did not tune for.
+"""Fusion never hurts (docs/design.md §10, §12): a matrix of data the project did not tune for.
 
 For every case, each fused method's MAE per axis must be <= 1.1 x the better of its
 instantaneous input and `imu_only` (same start, same IMU), + 0.02 m/s. The cases cross

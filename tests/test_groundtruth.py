@@ -1,4 +1,4 @@
-"""Ground-truth kinematics from 10 Hz base poses (DESIGN 5) against an analytic trajectory."""
+"""Ground-truth kinematics from 10 Hz base poses (docs/design.md §5) against analytic motion."""
 
 from __future__ import annotations
 

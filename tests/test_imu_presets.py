@@ -1,4 +1,4 @@
-"""IMU noise presets from datasheets (DESIGN 12): conversions, names, grades."""
+"""IMU noise presets from datasheets (docs/design.md §12): conversions, names, grades."""
 
 import math
 

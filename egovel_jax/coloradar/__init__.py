@@ -1,4 +1,4 @@
-"""The Coloradar dataset format, read and written (DESIGN 3).
+"""The Coloradar dataset format, read and written (docs/design.md §3).
 
 Public API: `open_sequence`, `Sequence`, `read_calib`, `write_calib`, `write_sequence`, the
 per-file `read_*`/`write_*` parsers, name resolution (`canonical_name`, `resolve_sequence`,

@@ -1,4 +1,6 @@
-"""Parsers and writers for Coloradar's `calib/` folder (DESIGN 3). Each `read_*` has a `write_*`.
+"""Parsers and writers for Coloradar's `calib/` folder (docs/design.md §3).
+
+Each `read_*` has a `write_*`.
 
 Units in memory are SI. Real releases differ in small ways that are handled here and logged:
 `key value` or `key: value` lines, time fields of `waveform_cfg.txt` in microseconds, the
@@ -402,9 +404,9 @@ def read_calib(calib_dir: str | Path) -> Calib:
 
     Requires the waveform, antenna, phase/frequency and coupling files and the base_to_cascade
     and base_to_imu transforms; other transforms, heatmap_cfg.txt and conventions.json are read
-    when present (absent conventions.json: the DESIGN 3 default; which one is used, and from
-    where, is logged). The coupling may cover fewer range bins than the range FFT (1 ..
-    num_adc_samples_per_chirp).
+    when present (absent conventions.json: the default of docs/conventions.md; which one is
+    used, and from where, is logged). The coupling may cover fewer range bins than the range FFT
+    (1 .. num_adc_samples_per_chirp).
 
     Raises:
         MissingFileError: a required file is absent (its path is in the message).
@@ -452,7 +454,8 @@ def read_calib(calib_dir: str | Path) -> Calib:
     if conv_path.is_file():
         conventions, origin = read_conventions(conv_path), "from this file"
     else:
-        conventions, origin = RadarConventions(), f"the DESIGN 3 default: no {layout.CONVENTIONS}"
+        conventions = RadarConventions()
+        origin = f"the default conventions (docs/conventions.md): no {layout.CONVENTIONS}"
     log.info("%s: radar conventions %s (%s)", d, conventions.to_dict(), origin)
     return Calib(wf, ant, pf, cp, transforms, heatmap, conventions)
 

@@ -1,4 +1,4 @@
-"""Where Coloradar things live on disk, and how names resolve (DESIGN 3).
+"""Where Coloradar things live on disk, and how names resolve (docs/design.md §3).
 
 A sequence folder is `<name>` or `<date>_<name>` (e.g. `2_28_2021_outdoors_run0`); short names
 used on the command line (`outdoor0`, `longboard2`, `edgar_army5`) map to the full ones.
@@ -77,7 +77,7 @@ PHASE_FREQUENCY_CALIB = Path("cascade") / "phase_frequency_calib.txt"
 COUPLING_CALIB = Path("cascade") / "coupling_calib.txt"
 HEATMAP_CFG = Path("cascade") / "heatmap_cfg.txt"
 #: Not in the Coloradar release: the board's sign conventions found by
-#: `experiments.check_conventions` (optional; absent means the DESIGN 3 default).
+#: `experiments.check_conventions` (optional; absent means the default of docs/conventions.md).
 CONVENTIONS = Path("cascade") / "conventions.json"
 TRANSFORMS_DIR = Path("transforms")
 TRANSFORM_NAMES = (

@@ -1,4 +1,4 @@
-"""Read and write one Coloradar sequence folder (DESIGN 3).
+"""Read and write one Coloradar sequence folder (docs/design.md §3).
 
 `open_sequence` checks everything that is cheap to check up front (counts, the first and last
 frame's size, contiguous frame numbers, monotonic stamps in one unit, finite IMU and pose rows,
@@ -213,7 +213,7 @@ _GRAVITY = 9.81
 
 
 def _check_streams(seq_dir: Path, radar_t: np.ndarray, imu: ImuData, gt: GroundTruth) -> None:
-    """Cross-checks between the streams of one sequence (DESIGN 11).
+    """Cross-checks between the streams of one sequence (docs/design.md §11).
 
     Refused: radar stamps that overlap neither the IMU nor the ground truth (different clocks
     or units). Logged: frames outside either span (the filter skips those outside the IMU,

@@ -1,4 +1,4 @@
-"""Typed views of the Coloradar calibration and sequence data (DESIGN 3).
+"""Typed views of the Coloradar calibration and sequence data (docs/design.md §3).
 
 All arrays are NumPy; units are SI (Hz, s, m, rad) whatever the file used. Frozen dataclasses so
 that a `Calib` can be hashed into a jit cache key only through the arrays derived from it.
@@ -48,10 +48,10 @@ class Waveform:
         """The carrier whose phase the slow-time (Doppler) sequence of a range bin follows (Hz).
 
         A range-FFT peak's phase advances with the frequency at the centre of the *sampled*
-        part of the sweep, not with f0: the fast-time term 2 pi S tau t (DESIGN 3), averaged by
-        a window centred on sample N / 2, adds S tau N / (2 fs) cycles, so
+        part of the sweep, not with f0: the fast-time term 2 pi S tau t (docs/design.md §3),
+        averaged by a window centred on sample N / 2, adds S tau N / (2 fs) cycles, so
         `f_D = f0 + S N / (2 fs)` (78.26 GHz for the cascade waveform, where f0 = 77 GHz would
-        make every velocity 1.6 % too large). DESIGN 3 counts fast time from the first ADC
+        make every velocity 1.6 % too large). The signal model counts fast time from the first ADC
         sample; on the board sampling starts `adc_start_time` into the ramp, which would add
         S * adc_start_time (0.3 %); that term is left out to match the signal convention.
         """
@@ -150,7 +150,8 @@ class Transform:
 class PhaseFrequencyCalib:
     """`cascade/phase_frequency_calib.txt`: per-virtual-channel phase and frequency errors.
 
-    Correction on raw samples (DESIGN 3), with P = phase_calibration, F = frequency_calibration:
+    Correction on raw samples (docs/design.md §4, step 2), with P = phase_calibration,
+    F = frequency_calibration:
     `x[tx, rx, :, n] *= (P[0, 0] / P[tx, rx])
         * exp(-j 2 pi (F[tx, rx] - F[0, 0]) (slope / cal_slope) (cal_fs / fs) n / N)`.
     """
@@ -196,7 +197,7 @@ IQ_ORDERS = ("IQ", "QI")
 
 @dataclass(frozen=True)
 class RadarConventions:
-    """Sign conventions of a board's ADC data (DESIGN 3; docs/conventions.md).
+    """Sign conventions of a board's ADC data (docs/design.md §3; docs/conventions.md).
 
     With s_az = `array_phase_sign`, s_el = `array_phase_sign_elevation`, s_d = `doppler_sign`, a
     scatterer at range r along unit direction u gives on virtual element (tx m, rx q), loop l,
@@ -207,9 +208,9 @@ class RadarConventions:
     (tau = 2 r / c with r at the chirp start (l M + m) Tc, so s_d also signs the TDM-MIMO phase
     across the TX slots of a loop), stored as int16 pairs (I, Q) = (Re, Im) when
     `iq_order == "IQ"` and (Q, I) when `"QI"`. The default (+1, +1, +1, "IQ") is the simulator's
-    DESIGN 3 convention. Reading QI data as IQ gives `Q + j I = j conj(I + j Q)`: every phase,
-    the beat tone's included, changes sign, so the range peaks land in the upper (negative
-    frequency) half of the range FFT.
+    convention (docs/design.md §3). Reading QI data as IQ gives `Q + j I = j conj(I + j Q)`:
+    every phase, the beat tone's included, changes sign, so the range peaks land in the upper
+    (negative frequency) half of the range FFT.
 
     Raises:
         ValueError: a sign other than +1/-1 or an I/Q order other than "IQ"/"QI" (the message

@@ -1,5 +1,5 @@
-"""Radar signal processing: ADC frames to the calibrated complex cube (DESIGN 4), bin axes and
-the virtual array (DESIGN 3), and the reference cascade calibration.
+"""Radar signal processing: ADC frames to the calibrated complex cube (docs/design.md §4), bin axes
+and the virtual array (docs/design.md §3), and the reference cascade calibration.
 
 Public API:
 - `CubeConfig`, `CubePrep`, `prepare_cube`, `adc_to_cube` (jit, batched), `make_cube_fn`,

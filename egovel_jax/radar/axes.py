@@ -1,7 +1,7 @@
-"""Physical meaning of the cube's bins and the virtual array (DESIGN 3 and 4).
+"""Physical meaning of the cube's bins and the virtual array (docs/design.md §3 and §4).
 
-Signal convention (DESIGN 3): a scatterer at range r along unit direction u (sensor frame: x
-boresight, y left, z up) gives on virtual element (tx m, rx q) in loop l at ADC sample n
+Signal convention (docs/design.md §3): a scatterer at range r along unit direction u (sensor
+frame: x boresight, y left, z up) gives on virtual element (tx m, rx q) in loop l at ADC sample n
 
     a * exp(+j (2 pi S tau n / fs + 2 pi f0 tau + (2 pi / lambda) (u_y y_mq + u_z z_mq))),
 
@@ -30,8 +30,8 @@ def virtual_array_positions(antenna: AntennaConfig) -> np.ndarray:
     """Virtual-element positions in the sensor frame (m), tx-major: channel c = tx * num_rx + rx.
 
     `y = (az_tx + az_rx) * d`, `z = (el_tx + el_rx) * d`, `x = 0`, with d half a wavelength at
-    the antenna's design frequency (DESIGN 3). The array phase of channel c for a plane wave from
-    unit direction u is then `(2 pi / lambda) * (positions[c] @ u)`.
+    the antenna's design frequency (docs/design.md §3). The array phase of channel c for a plane
+    wave from unit direction u is then `(2 pi / lambda) * (positions[c] @ u)`.
 
     Returns:
         (num_tx * num_rx, 3) float64.
@@ -98,8 +98,8 @@ def velocity_axis(
     `v_k = f_k * lambda_D / (2 T_loop)` (lambda_D: `Waveform.doppler_wavelength`), with f_k =
     `numpy.fft.fftfreq(L)` in cycles per loop
     (fftshifted when `fftshift`), L = doppler_bins (default: the loops per frame). Under the
-    DESIGN 3 convention and a forward FFT, positive f_k is a receding target; with fftshift the
-    centre bin L // 2 is zero velocity. True speeds outside [-lambda / (4 T_loop),
+    signal convention of docs/design.md §3 and a forward FFT, positive f_k is a receding target;
+    with fftshift the centre bin L // 2 is zero velocity. True speeds outside [-lambda / (4 T_loop),
     lambda / (4 T_loop)) appear wrapped into this axis.
     """
     n = waveform.num_chirps_per_frame if doppler_bins is None else int(doppler_bins)
@@ -136,8 +136,8 @@ def angle_axis(num_bins: int, fftshift: bool = True) -> np.ndarray:
 def tdm_doppler_phase(waveform: Waveform, radial_velocity) -> np.ndarray:
     """Phase (rad) a target of radial velocity v adds to TX slot m: `4 pi v m Tc / lambda_D`.
 
-    TX m fires m * Tc after TX 0 within a loop (DESIGN 3), and the range grows by v m Tc in that
-    time. Multiply channel (m, rx) by `exp(-1j * phase[..., m])` to compensate before a
+    TX m fires m * Tc after TX 0 within a loop (docs/design.md §3), and the range grows by v m Tc
+    in that time. Multiply channel (m, rx) by `exp(-1j * phase[..., m])` to compensate before a
     direction-of-arrival estimate. v can be an array; the TX axis is appended last.
 
     The velocity read from a Doppler bin is only known modulo lambda / (2 T_loop); compensating

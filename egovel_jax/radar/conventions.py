@@ -1,7 +1,7 @@
 """Detect a board's sign conventions from data with ground truth (issue 12; docs/conventions.md).
 
 The hypotheses are the 16 `RadarConventions` (s_az, s_el, s_d = +-1, I/Q order "IQ" or "QI").
-The measured model (DESIGN 3 with signs) is
+The measured model (docs/design.md §3 with signs) is
 
     x[m, q, l, n] = a exp(j (2 pi S tau t + s_d 2 pi f0 tau
                              + (2 pi / lambda)(s_az u_y y + s_el u_z z))),
@@ -289,8 +289,8 @@ def check_sequence_conventions(
 
     Args:
         seq: a sequence name (short or full) or a path to its folder.
-        root: look for the named sequence under this data root (default: DESIGN 3's order,
-            real data then simulated).
+        root: look for the named sequence under this data root (default: the resolution order
+            of docs/design.md §3, real data then simulated).
         num_frames: frames used (spread over those with a target).
         write: write `calib/cascade/conventions.json` beside the sequence (atomically).
         seed: RANSAC key.

@@ -1,10 +1,10 @@
-"""Classical detection: ADC frames -> CFAR point cloud with Doppler (DESIGN 8, issue 6).
+"""Classical detection: ADC frames -> CFAR point cloud with Doppler (docs/design.md §8, issue 6).
 
 The front end of the `doppler_lsq` baseline (REVE-style). Per frame:
 
 1. Calibrated channel-domain range-Doppler data `X[range, doppler, channel]` from
    `egovel_jax.radar.adc_to_range_doppler` (phase/frequency calibration, range window + FFT,
-   coupling subtraction, Doppler window + FFT; DESIGN 4 steps 1-6), 192 tx-major channels.
+   coupling subtraction, Doppler window + FFT; docs/design.md §4 steps 1-6), 192 tx-major channels.
 2. Non-coherent range-Doppler map `P[r, d] = sum_c |X[r, d, c]|^2`.
 3. 2-D CFAR (cell averaging or ordered statistic) on P: cell under test (CUT) against the
    training cells of a rectangular ring (guard cells excluded), both axes circular (both are FFT
@@ -343,7 +343,7 @@ def prepare_detection(calib: Calib, config: DetectionConfig = DetectionConfig())
 
     conv = calib.conventions
     s_az, s_el, s_d = conv.array_phase_sign, conv.array_phase_sign_elevation, conv.doppler_sign
-    lam = wf.wavelength  # array phase: DESIGN 3 steers with c / f0
+    lam = wf.wavelength  # array phase: docs/design.md §3 steers with c / f0
     lam_doppler = wf.doppler_wavelength  # slow-time phase (module docstring)
     d = ant.element_spacing
     positions = virtual_array_positions(ant)

@@ -1,13 +1,13 @@
-"""The TI MMWCAS-RF-EVM cascade board as DESIGN 3 describes it, built without any file.
+"""The TI MMWCAS-RF-EVM cascade board as docs/design.md §3 describes it, built without any file.
 
 `ti_cascade_calib()` returns a complete `Calib` (waveform, antenna positions, identity
 phase/frequency calibration, zero coupling, identity transforms) that tests and the simulator
 start from; every part can be overridden.
 
-Waveform (DESIGN 3): start 77 GHz, slope 79 MHz/us, 8 Msps, 256 samples, idle 5 us, ADC start
-3 us, ramp end 35 us, 16 loops of 12 TX. That gives Tc = 40 us, a loop of 480 us, a range bin of
-c fs / (2 S N) = 0.0593 m, a Doppler bin of lambda / (2 L T_loop) = 0.254 m/s and an unambiguous
-radial speed of +-lambda / (4 T_loop) = +-2.03 m/s.
+Waveform (docs/design.md §3): start 77 GHz, slope 79 MHz/us, 8 Msps, 256 samples, idle 5 us,
+ADC start 3 us, ramp end 35 us, 16 loops of 12 TX. That gives Tc = 40 us, a loop of 480 us, a
+range bin of c fs / (2 S N) = 0.0593 m, a Doppler bin of lambda / (2 L T_loop) = 0.254 m/s and an
+unambiguous radial speed of +-lambda / (4 T_loop) = +-2.03 m/s.
 
 Antenna positions: the TI cascade reference layout in half-wavelengths at F_design = 76.8 GHz.
 """
@@ -46,7 +46,7 @@ def ti_cascade_waveform(
     adc_start_time: float = 3e-6,
     ramp_end_time: float = 35e-6,
 ) -> Waveform:
-    """The DESIGN 3 cascade waveform (SI units); keyword arguments override single fields."""
+    """The cascade waveform of docs/design.md §3 (SI units); keyword arguments override fields."""
     return Waveform(
         num_rx=16,
         num_tx=12,
@@ -88,7 +88,7 @@ def ti_cascade_calib(
     coupling: np.ndarray | None = None,
     transforms: dict[str, Transform] | None = None,
 ) -> Calib:
-    """A complete `Calib` for the DESIGN 3 cascade board.
+    """A complete `Calib` for the cascade board of docs/design.md §3.
 
     Args:
         waveform: defaults to `ti_cascade_waveform()`.

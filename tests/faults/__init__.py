@@ -1,1 +1,1 @@
-"""Fault-injection suite (DESIGN 11): damaged input, kills, full disks, filter faults."""
+"""Fault-injection suite (docs/design.md §11): damaged input, kills, full disks, filter faults."""

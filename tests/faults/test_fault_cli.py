@@ -1,5 +1,5 @@
 """The command-line entry points on damaged input: exit code != 0, one `error:` line naming
-the file, no traceback (DESIGN 11).
+the file, no traceback (docs/design.md §11).
 
 A few run as real subprocesses (`python -m experiments.X`, started together); the other cases
 call the same `main(argv)` in-process, which is what the subprocess runs, without the ~4 s of

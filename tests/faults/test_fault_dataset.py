@@ -1,6 +1,6 @@
-"""Dataset build under faults (DESIGN 11): an interrupted build (exception, full disk, SIGKILL)
-leaves no file that reads as complete; damaged frames and a too-small disk stop it before it
-writes. (A KeyboardInterrupt mid-build and an incomplete file's refusal are in
+"""Dataset build under faults (docs/design.md §11): an interrupted build (exception, full disk,
+SIGKILL) leaves no file that reads as complete; damaged frames and a too-small disk stop it before
+it writes. (A KeyboardInterrupt mid-build and an incomplete file's refusal are in
 tests/test_dataset.py.)
 """
 

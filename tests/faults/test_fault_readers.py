@@ -1,4 +1,4 @@
-"""Every Coloradar reader on damaged input (DESIGN 3, 11): one table of faults.
+"""Every Coloradar reader on damaged input (docs/design.md §3, §11): one table of faults.
 
 Each case damages a valid sequence (tests/coloradar_fixtures.py) and expects either a clear
 error of the package's types naming the file (and the line where there is one) and what was

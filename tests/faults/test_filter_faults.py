@@ -1,4 +1,4 @@
-"""The EKF under faults (DESIGN 7, 11), through the public `egovel_jax.ekf` API, in float32.
+"""The EKF under faults (docs/design.md §7, §11), through the public `egovel_jax.ekf` API, float32.
 
 A 5-minute noisy sequence of the analytic trajectory (tests/test_ekf_trajectory.py: 200 Hz
 IMU with 3DM-GX5-like noise and drifting biases, 5 Hz radar with a full random covariance per
