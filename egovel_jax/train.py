@@ -22,8 +22,9 @@ of the same global batch.
 A short final batch is padded to the batch size with zero cubes of weight 0 (excluded from the
 loss and from batch-norm statistics), so a run compiles one train step and one eval step.
 
-`train(...)` runs epochs with Adam, early stopping on the validation loss, and keeps the best and
-the latest checkpoint (`egovel_jax.checkpoint`); `resume=True` continues a killed run from its
+`train(...)` runs epochs with Adam, early stopping on the validation figure of
+`TrainConfig.selection` (loss or MAE), and keeps the best and the two latest checkpoints
+(`egovel_jax.checkpoint`); `resume=True` continues a killed run from its
 latest checkpoint (parameters, batch statistics, optimiser state, RNG, epoch, early-stopping
 state) and, the data order being a function of (seed, epoch), ends exactly like an uninterrupted
 run.
