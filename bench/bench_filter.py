@@ -1,6 +1,9 @@
-"""Filter throughput: `run_filter` (jit, vmap, grad) against a NumPy loop and filterpy (DESIGN 10).
+"""Filter throughput: `run_filter` (jit, vmap, grad) against a NumPy loop and filterpy.
 
     python -m bench.bench_filter [--duration 60] [--batches 8 64] [--repeats 15] [--json PATH]
+        [--updates ekf iekf ukf]
+
+(The targets these figures are held to: docs/design.md and BENCHMARKS.md.)
 
 Workload: `duration` s of 200 Hz IMU and 5 Hz radar (`bench._filter_data`), float32 for JAX,
 float64 for the NumPy baselines (what they would use). Figures, each from the same run:
@@ -24,7 +27,11 @@ float64 for the NumPy baselines (what they would use). Figures, each from the sa
 - `gradient`: `jax.grad` of the mean squared radar-frame velocity error with respect to the
   four noise densities of `FilterParams`, against the same loss without the gradient (`forward`)
   and against `run_filter`. `before` is the same gradient with the covariance step of the
-  propagation not rematerialised (the code before that change), traced in the same run.
+  propagation not rematerialised (the code before that change), traced in the same run;
+- `updates`: the same `run_filter`, loss forward and gradient with each radar update
+  (`run_filter(..., update=...)`: "ekf", "iekf", "ukf" with their default options), timed
+  interleaved with the figures above ("ekf" is `jax.single` and `gradient` themselves), each
+  checked against `run_filter_reference` with the same update.
 
 Each baseline's result is checked against the reference (max velocity difference), so the
 speeds compare the same computation.
@@ -33,6 +40,7 @@ speeds compare the same computation.
 from __future__ import annotations
 
 import argparse
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +65,7 @@ from egovel_jax.ekf.reference import (  # the same NumPy rotation helpers as the
     _skew,
     run_filter_reference,
 )
+from egovel_jax.ekf.updates import update_config
 
 
 def _params(dtype=None):
@@ -205,14 +214,14 @@ def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> 
 # --- the gradient -----------------------------------------------------------------------------
 
 
-def _velocity_loss(noise, params, inputs, init, truth):
+def _velocity_loss(noise, params, inputs, init, truth, update="ekf"):
     p = params._replace(
         gyro_noise_density=noise[0],
         accel_noise_density=noise[1],
         gyro_bias_random_walk=noise[2],
         accel_bias_random_walk=noise[3],
     )
-    out = ekf.run_filter(p, inputs, init)
+    out = ekf.run_filter(p, inputs, init, update=update)
     err = out.radar_velocity - truth
     return jnp.mean(err * err)
 
@@ -228,8 +237,49 @@ def _propagate_covariance_without_remat(P0, N6, Qd):
     return jax.lax.scan(step, P0, (N6, Qd))
 
 
-def _grad_fn():
-    return ekf.jit_filter(jax.grad(_velocity_loss))
+def _grad_fn(update="ekf"):
+    return ekf.jit_filter(jax.grad(functools.partial(_velocity_loss, update=update)))
+
+
+def _update_calls(update, params, inputs, init, args) -> dict:
+    """run_filter, the loss forward and its gradient with one update (for the interleaving)."""
+    run_u = ekf.jit_filter(update=update)
+    loss_u = ekf.jit_filter(functools.partial(_velocity_loss, update=update))
+    grad_u = _grad_fn(update)
+    return {
+        f"{update}_run_filter": lambda: run_u(params, inputs, init),
+        f"{update}_forward": lambda: loss_u(*args),
+        f"{update}_gradient": lambda: grad_u(*args),
+    }
+
+
+def _update_figures(update, t, calls, steps, params, streams, ref_args, init) -> dict:
+    """The `updates` entry of one update (module docstring), from the interleaved timings."""
+    out = jax.tree_util.tree_map(np.asarray, calls[f"{update}_run_filter"]())
+    ref = run_filter_reference(params, *ref_args, init, update=update)
+    run_t, fwd_t, grad_t = (t[f"{update}_{k}"] for k in ("run_filter", "forward", "gradient"))
+    grad = calls[f"{update}_gradient"]()
+    cfg = update_config(update)
+    options = {"iekf": {"iekf_iterations": cfg.iekf_iterations}}.get(update, {})
+    if update == "ukf":
+        options = {"ukf_alpha": cfg.ukf_alpha, "ukf_beta": cfg.ukf_beta, "ukf_kappa": cfg.ukf_kappa}
+    return {
+        "options": options,
+        "run_filter": run_t,
+        "imu_steps_per_s": run_t.rate(steps),
+        "forward": fwd_t,
+        "gradient": grad_t,
+        "gradient_over_forward": grad_t.median / fwd_t.median,
+        "gradient_over_run_filter": grad_t.median / run_t.median,
+        "gradient_finite": bool(all(np.all(np.isfinite(np.asarray(g))) for g in grad)),
+        "applied_frames": int(out.radar_applied.sum()),
+        "velocity_rmse_vs_truth": float(
+            np.sqrt(np.mean((out.radar_velocity - streams.z_true) ** 2))
+        ),
+        "max_abs_velocity_diff_vs_reference": float(
+            np.max(np.abs(out.radar_velocity - ref.radar_velocity))
+        ),
+    }
 
 
 def run(
@@ -239,6 +289,7 @@ def run(
     baseline_repeats: int = 3,
     before: bool = True,
     gradient: bool = True,
+    updates: tuple[str, ...] = ekf.UPDATES,
 ) -> dict:
     """All filter figures as a JSON-ready dict (see the module docstring).
 
@@ -248,6 +299,7 @@ def run(
         repeats, baseline_repeats: timed calls of the JAX functions and of the NumPy baselines.
         before: also time the gradient as traced before the covariance step was rematerialised.
         gradient: time the gradient at all (its compilation is the slowest part).
+        updates: the radar updates of the `updates` entry (needs `gradient`; () skips it).
     """
     if duration <= 0:
         raise ValueError(f"duration: expected > 0 s, found {duration}")
@@ -326,7 +378,17 @@ def run(
             finally:
                 filter_module._propagate_covariance = current
             calls["gradient_before"] = lambda: grad_before(*args)
-    t = _timing.time_interleaved(calls, repeats=repeats, block=block)
+        for update in updates:
+            if update == "ekf":  # the figures above are the EKF's
+                calls.update(ekf_run_filter=calls["run_filter"], ekf_forward=calls["forward"])
+                calls["ekf_gradient"] = calls["gradient"]
+            else:
+                calls.update(_update_calls(update, params, inputs, init, args))
+    # The EKF's aliases are timed once, under their first names.
+    aliases = {"ekf_run_filter": "run_filter", "ekf_forward": "forward", "ekf_gradient": "gradient"}
+    timed = {k: f for k, f in calls.items() if k not in aliases}
+    t = _timing.time_interleaved(timed, repeats=repeats, block=block)
+    t.update({k: t[v] for k, v in aliases.items() if k in calls})
     t_jax = t["run_filter"]
     jax_rate = t_jax.rate(steps)
 
@@ -410,6 +472,20 @@ def run(
                 ),
             }
 
+        if updates:
+            result["updates"] = {
+                "what": "run_filter (IMU steps/s), the loss forward and the gradient of "
+                "`gradient` with each radar update, on the workload of `jax.single`",
+                "timed": "interleaved with run_filter and the gradient above, round by round",
+            }
+            for update in updates:
+                result["updates"][update] = _update_figures(
+                    update, t, calls, steps, params, streams, ref_args, init
+                )
+                result["updates"][update]["imu_steps_per_s_over_ekf"] = (
+                    result["updates"][update]["imu_steps_per_s"] / jax_rate
+                )
+
     k = int(inputs.schedule.slot_dt.shape[1])
     for b in batches:
         seqs = [make_streams(duration, seed=i) for i in range(b)]
@@ -442,11 +518,25 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--baseline-repeats", type=int, default=3)
     ap.add_argument("--no-before", action="store_true", help="skip the before-change gradient")
+    ap.add_argument(
+        "--updates",
+        nargs="*",
+        default=list(ekf.UPDATES),
+        choices=list(ekf.UPDATES),
+        help="radar updates to time with their gradient (default: all; none: skip)",
+    )
     ap.add_argument("--json", default=None, help="write the figures here")
     a = ap.parse_args(argv)
     res = _timing.wrap(
         "filter",
-        lambda: run(a.duration, tuple(a.batches), a.repeats, a.baseline_repeats, not a.no_before),
+        lambda: run(
+            a.duration,
+            tuple(a.batches),
+            a.repeats,
+            a.baseline_repeats,
+            not a.no_before,
+            updates=tuple(a.updates),
+        ),
     )
     j = res["jax"]
     w = res["workload"]
@@ -475,6 +565,14 @@ def main(argv=None) -> None:
     print(f"gradient / forward: {g['gradient_over_forward']:.2f}")
     if "before" in g:
         print(f"  before: {g['before']['gradient_over_forward']:.2f}")
+    for name, u in res.get("updates", {}).items():
+        if isinstance(u, dict):
+            print(
+                f"update {name}: {u['imu_steps_per_s']:.3g} IMU steps/s "
+                f"(x{u['imu_steps_per_s_over_ekf']:.2f} the EKF), gradient / forward "
+                f"{u['gradient_over_forward']:.2f}, vs reference "
+                f"{u['max_abs_velocity_diff_vs_reference']:.1e} m/s"
+            )
     if a.json:
         _timing.write_json(a.json, res)
 

@@ -1,10 +1,11 @@
-"""Pure-function error-state EKF fusing IMU and radar ego-velocity (DESIGN 7).
+"""Pure-function error-state filter fusing IMU and radar ego-velocity (docs/design.md).
 
     from egovel_jax import ekf
     inputs = ekf.make_filter_inputs(t_imu, gyro, accel, t_radar, v_radar, cov_radar)
     params = ekf.make_params(R_imu_radar=R_IR, p_imu_radar=p_IR)
     init = ekf.init_from_data(params, inputs)
-    out = jax.jit(ekf.run_filter, compiler_options=ekf.CPU_COMPILER_OPTIONS)(params, inputs, init)
+    out = ekf.jit_filter()(params, inputs, init)  # the paper's EKF update
+    out = ekf.jit_filter()(params, inputs, init, update="ukf")  # or "iekf", docs/filter_updates.md
 
 `reference.run_filter_reference` is the same filter as a plain NumPy loop.
 """
@@ -14,6 +15,8 @@ from egovel_jax.ekf.filter import (
     DEFAULT_GATE,
     ERROR_STATE_DIM,
     ROBUST_DEFAULTS,
+    UPDATE_OPTIONS,
+    UPDATES,
     FilterInit,
     FilterOutputs,
     FilterParams,
@@ -53,6 +56,8 @@ __all__ = [
     "ROBUST_DEFAULTS",
     "SourceState",
     "StepSchedule",
+    "UPDATES",
+    "UPDATE_OPTIONS",
     "init_from_data",
     "init_from_groundtruth",
     "initial_covariance",

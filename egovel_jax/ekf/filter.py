@@ -1,6 +1,9 @@
-"""Error-state EKF fusing an IMU with radar ego-velocity, as a pure `lax.scan` (DESIGN 7).
+"""Error-state filter fusing an IMU with radar ego-velocity, as a pure `lax.scan`.
 
-Paper: Rai et al., arXiv 2506.14294, Sec. III-B and Algorithm 1.
+Paper: Rai et al., arXiv 2506.14294, Sec. III-B and Algorithm 1 (design notes: docs/design.md).
+The state and measurement model are in `egovel_jax.ekf.model`, the radar update (the paper's
+EKF, an iterated EKF or an unscented update, `run_filter(..., update=...)`) in
+`egovel_jax.ekf.updates`; this module propagates and runs the scan.
 
 Structure of `run_filter`
     The radar stamps cut the IMU stream into intervals (`inputs.StepSchedule`). An outer
@@ -49,13 +52,15 @@ Error propagation, first order (Phi = I + F dt, Qd = G Qc G^T dt)
 Measurement (a radar frame at its own stamp)
     z = R_IR^T (R_WI^T v_W + [w_I]x p_IR),  w_I = gyro(t_radar) - b_g,
     with gyro(t_radar) linearly interpolated between the IMU samples around the stamp.
-    H = dh/dx at x = 0 by `jax.jacfwd`; in closed form
+    H = dh/dx at x = 0, in closed form (`model.measurement_and_jacobian`; the same as
+    `measurement_jacobian`, by `jax.jacfwd`)
     H = [R_IR^T R^T [v]x,  R_IR^T R^T,  R_IR^T [p_IR]x,  0].
     Measurement covariance: R_k = (1 - alpha) R_fixed + alpha s Sigma_k, alpha =
     `network_cov_weight` (0: the paper's `ekf_vm`, 1: `ekf_vm_sigma`), s = `network_cov_scale`.
-    Update: S = H P H^T + R_k, K = P H^T S^-1 (closed-form 3x3 Cholesky), dx = K y, Joseph
-    form P = (I - K H) P (I - K H)^T + K R_k K^T, symmetrised, its diagonal loaded by 16 eps
-    (float32 definiteness). Chi-square gate: a frame whose
+    Update ("ekf", the default): S = H P H^T + R_k, K = P H^T S^-1 (closed-form 3x3
+    Cholesky), dx = K y, Joseph form P = (I - K H) P (I - K H)^T + K R_k K^T, symmetrised,
+    its diagonal loaded by 16 eps (float32 definiteness); "iekf" and "ukf" replace how dx and
+    P come about (`egovel_jax.ekf.updates`), not the rest. Chi-square gate: a frame whose
     NIS = y^T S^-1 y exceeds `gate_threshold` is not applied. A frame is invalid (skipped) when
     `radar_valid` is False, the measurement (or a needed Sigma) is not finite, or S is not
     positive definite; every quantity is computed on sanitised values and selected with
@@ -80,6 +85,7 @@ Differentiability
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -91,21 +97,24 @@ from egovel_jax import so3
 from egovel_jax.ekf.inputs import FilterInputs
 from egovel_jax.ekf.linalg import mm as _mm
 from egovel_jax.ekf.linalg import mv as _mv
-from egovel_jax.ekf.linalg import spd3_inverse as _spd3_inverse
 from egovel_jax.ekf.linalg import sym as _sym
 from egovel_jax.ekf.linalg import transpose as _t
-from egovel_jax.ekf.params import DEFAULT_GATE, FilterParams, make_params
-from egovel_jax.ekf.robust import (
-    ROBUST_DEFAULTS,
-    SourceState,
-    initial_source_state,
-    robust_factors,
-    update_source,
-    usable_axes,
+from egovel_jax.ekf.model import (
+    ERROR_STATE_DIM,
+    NavState,
+    inject_error,
+    measurement_covariance,
+    measurement_jacobian,
+    measurement_model,
 )
+from egovel_jax.ekf.params import DEFAULT_GATE, FilterParams, make_params
+from egovel_jax.ekf.robust import ROBUST_DEFAULTS, SourceState, initial_source_state
+from egovel_jax.ekf.updates import UKF_ALPHA, UPDATES, radar_update, update_config
 
 __all__ = [
     "CPU_COMPILER_OPTIONS",
+    "UPDATES",
+    "UPDATE_OPTIONS",
     "jit_filter",
     "DEFAULT_GATE",
     "ERROR_STATE_DIM",
@@ -124,8 +133,9 @@ __all__ = [
     "run_filter",
 ]
 
-ERROR_STATE_DIM = 12
-_TH, _V, _BG, _BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+#: The keyword options of `run_filter` that choose the update; static under `jax.jit`.
+UPDATE_OPTIONS = ("update", "iekf_iterations", "ukf_alpha", "ukf_beta", "ukf_kappa")
+
 #: XLA options for `jax.jit(run_filter, compiler_options=CPU_COMPILER_OPTIONS)` on CPU (also under
 #: vmap and grad). Measured with jax 0.10.2 on 2 cores: XLA:CPU's newer fusion emitters take about
 #: twice as long to compile this graph (4 s instead of 2 s forward, 14 s instead of 7 s for the
@@ -138,30 +148,22 @@ CPU_COMPILER_OPTIONS = {
 }
 
 
-def jit_filter(fn=None):
-    """`jax.jit(fn)` (default `run_filter`) with `CPU_COMPILER_OPTIONS` when running on CPU."""
-    fn = run_filter if fn is None else fn
-    if jax.default_backend() == "cpu":
-        return jax.jit(fn, compiler_options=CPU_COMPILER_OPTIONS)
-    return jax.jit(fn)
+def jit_filter(fn=None, **options):
+    """`jax.jit(fn)` with `CPU_COMPILER_OPTIONS` when running on CPU.
 
-
-class NavState(NamedTuple):
-    """Nominal navigation state (leading batch/time axes allowed).
-
-    Attributes:
-        q_WI: (4,) unit quaternion xyzw, IMU-to-world rotation.
-        v_W: (3,) m/s, IMU velocity in the world frame.
-        p_W: (3,) m, IMU position in the world frame (nominal only, never corrected).
-        b_g: (3,) rad/s, gyro bias (measured = true + b_g + noise).
-        b_a: (3,) m/s^2, accelerometer bias.
+    Args:
+        fn: the function to compile (default `run_filter`, whose `UPDATE_OPTIONS` are then
+            static: `jit_filter()(params, inputs, init, update="ukf")` works).
+        **options: keyword arguments bound to `fn` before compiling (static), e.g.
+            `jit_filter(update="iekf", iekf_iterations=5)`.
     """
-
-    q_WI: Array
-    v_W: Array
-    p_W: Array
-    b_g: Array
-    b_a: Array
+    static = UPDATE_OPTIONS if fn is None else ()
+    fn = run_filter if fn is None else fn
+    if options:
+        fn = functools.partial(fn, **options)
+        static = tuple(k for k in static if k not in options)
+    kw = {"compiler_options": CPU_COMPILER_OPTIONS} if jax.default_backend() == "cpu" else {}
+    return jax.jit(fn, static_argnames=static, **kw)
 
 
 class FilterInit(NamedTuple):
@@ -180,10 +182,11 @@ class FilterOutputs(NamedTuple):
         imu_state: NavState with leading (M,): nominal state at every IMU stamp (after all
             radar updates at earlier stamps, before one at the same stamp).
         imu_P_diag: (M, 12) diagonal of the error covariance at IMU stamps.
-        radar_predicted: (N, 3) m/s, predicted measurement h(x^-) at the radar stamp.
+        radar_predicted: (N, 3) m/s, predicted measurement h(x^-) at the radar stamp (the
+            sigma-point mean for the unscented update).
         radar_innovation: (N, 3) z - h(x^-) (0 for invalid frames).
-        radar_innovation_cov: (N, 3, 3) S = H P^- H^T + R_k, with R_k as the update used it
-            (noise scale, robust weight and distrusted axes applied).
+        radar_innovation_cov: (N, 3, 3) S = H P^- H^T + R_k (unscented: P_zz + R_k), with R_k
+            as the update used it (noise scale, robust weight and distrusted axes applied).
         radar_nis: (N,) normalised innovation squared y^T S^-1 y (0 for invalid frames).
         radar_applied, radar_gated, radar_invalid, radar_rejected: (N,) bool; exactly one is
             True per frame (rejected: valid, not gated, but its source is distrusted).
@@ -222,66 +225,6 @@ class FilterOutputs(NamedTuple):
     final: FilterInit
 
 
-# --- measurement --------------------------------------------------------------------------------
-
-
-def measurement_model(params: FilterParams, state: NavState, gyro: Array) -> Array:
-    """Radar-frame velocity predicted from the state: z = R_IR^T (R_WI^T v_W + w_I x p_IR).
-
-    Args:
-        params: FilterParams (uses R_imu_radar, p_imu_radar).
-        state: NavState (uses q_WI, v_W, b_g).
-        gyro: (3,) rad/s, raw gyro reading at the radar stamp (the bias is removed here).
-    """
-    w_I = gyro - state.b_g
-    v_I = so3.rotate(so3.conjugate(state.q_WI), state.v_W)
-    return _mv(_t(params.R_imu_radar), v_I + jnp.cross(w_I, params.p_imu_radar))
-
-
-def inject_error(state: NavState, dx: Array) -> NavState:
-    """x (+) dx: q <- Exp(dtheta) (x) q (world-frame error), v, b_g, b_a additive."""
-    q = so3.normalize(so3.multiply(so3.exp_quat(dx[..., _TH]), state.q_WI))
-    return NavState(
-        q_WI=q,
-        v_W=state.v_W + dx[..., _V],
-        p_W=state.p_W,
-        b_g=state.b_g + dx[..., _BG],
-        b_a=state.b_a + dx[..., _BA],
-    )
-
-
-def measurement_jacobian(params: FilterParams, state: NavState, gyro: Array) -> Array:
-    """H = d h(x (+) dx) / d dx at dx = 0, (3, 12), by forward-mode autodiff."""
-    dx0 = jnp.zeros((ERROR_STATE_DIM,), dtype=state.v_W.dtype)
-    return jax.jacfwd(lambda dx: measurement_model(params, inject_error(state, dx), gyro))(dx0)
-
-
-def _measurement_and_jacobian(params: FilterParams, state: NavState, gyro: Array):
-    """h(x) and H = [R_IR^T R^T [v]x, R_IR^T R^T, R_IR^T [p_IR]x, 0] in closed form, (3,), (3, 12).
-
-    The same values as `measurement_model` and `measurement_jacobian` (to rounding), from one
-    rotation matrix: inside the scan every autodiff lane and every quaternion rotation is one
-    more small kernel per update, which on XLA:CPU costs more than the arithmetic.
-    """
-    A = _t(_mm(so3.quat_to_matrix(state.q_WI), params.R_imu_radar))  # R_IR^T R_WI^T
-    R_IR_t = _t(params.R_imu_radar)
-    w_I = gyro - state.b_g
-    z = _mv(A, state.v_W) + _mv(R_IR_t, jnp.cross(w_I, params.p_imu_radar))
-    zero = jnp.zeros_like(A)
-    H = jnp.concatenate(
-        [_mm(A, so3.skew(state.v_W)), A, _mm(R_IR_t, so3.skew(params.p_imu_radar)), zero], axis=-1
-    )
-    return z, H
-
-
-def measurement_covariance(params: FilterParams, network_cov: Array) -> Array:
-    """R_k = (1 - alpha) R_fixed + alpha s Sigma_k (alpha = network_cov_weight)."""
-    alpha = params.network_cov_weight
-    return (1.0 - alpha) * params.measurement_covariance + alpha * (
-        params.network_cov_scale * network_cov
-    )
-
-
 # --- propagation --------------------------------------------------------------------------------
 
 
@@ -296,7 +239,7 @@ def _propagate_nominal(params: FilterParams, state: NavState, gyro, accel, dt):
     a = accel - state.b_a[None, :]
     half = so3.exp_quat(0.5 * w * dt[:, None])  # Exp(w dt / 2)
     dq = so3.multiply(half, half)  # Exp(w dt)
-    q_rel = _prefix_products(dq)  # dq_0 (x) ... (x) dq_k
+    q_rel = jax.lax.associative_scan(so3.multiply, dq)  # dq_0 (x) ... (x) dq_k
     q_end = so3.normalize(so3.multiply(state.q_WI[None, :], q_rel))
     q_start = jnp.concatenate([state.q_WI[None, :], q_end[:-1]], axis=0)
     R_mid = so3.quat_to_matrix(so3.multiply(q_start, half))
@@ -307,35 +250,6 @@ def _propagate_nominal(params: FilterParams, state: NavState, gyro, accel, dt):
     dp = v_start * dt[:, None] + 0.5 * acc_W * (dt * dt)[:, None]
     p_end = state.p_W[None, :] + jnp.cumsum(dp, axis=0)
     return q_end, v_end, p_end, R_mid, f_W
-
-
-def _prefix_products(dq: Array) -> Array:
-    """Running products dq_0 (x) ... (x) dq_k, (K, 4), by doubling (Hillis-Steele).
-
-    After the pass with shift d, entry k holds the product of the (up to) 2d increments ending
-    at k. Each pass is one fused kernel (log2 K of them); `lax.associative_scan` needs about
-    three times as many, and on XLA:CPU the kernel count, not the arithmetic, is the cost.
-    Shifting in the identity is exact (1 q = q in floating point).
-    """
-    k = dq.shape[0]
-    identity = so3.identity_quat(dq.dtype)
-    d = 1
-    while d < k:
-        earlier = jnp.concatenate([jnp.broadcast_to(identity, (d, 4)), dq[:-d]], axis=0)
-        dq = jax.lax.optimization_barrier(so3.multiply(earlier, dq))
-        d *= 2
-    return dq
-
-
-def _running_sum(x: Array) -> Array:
-    """cumsum over the K steps, (K, 3), as one product with a lower-triangular matrix of ones.
-
-    XLA:CPU lowers `jnp.cumsum` to reduce-windows and fusions around them (four kernels); the
-    K x K product (K ~ 40) is one kernel and its arithmetic is negligible.
-    """
-    k = x.shape[0]
-    lower = jnp.tril(jnp.ones((k, k), dtype=x.dtype))
-    return _mm(lower, x)
 
 
 def _transition_rows(R_mid: Array, f_W: Array, dt: Array) -> Array:
@@ -406,7 +320,7 @@ def _propagate_covariance(P0: Array, N6: Array, Qd: Array) -> tuple[Array, Array
     scan then stacks only the carry P per step, and the backward pass recomputes the two small
     products of `_transform` from it. On XLA:CPU every stacked intermediate is one more kernel
     per step in both directions, and those per-kernel costs, not the arithmetic, dominate the
-    gradient (60 s at 200 Hz: about 20 % faster, DESIGN 10, BENCHMARKS.md). The forward pass is
+    gradient (60 s at 200 Hz: about 20 % faster, BENCHMARKS.md). The forward pass is
     unchanged.
     """
 
@@ -416,120 +330,6 @@ def _propagate_covariance(P0: Array, N6: Array, Qd: Array) -> tuple[Array, Array
         return P, jnp.diagonal(P)
 
     return jax.lax.scan(jax.checkpoint(step), P0, (N6, Qd))
-
-
-# --- update -------------------------------------------------------------------------------------
-
-
-def _reset_covariance(P: Array, dtheta: Array) -> Array:
-    """P <- G P G^T, G = blockdiag(I + [dtheta/2]x, I, I, I) (only the attitude rows/columns)."""
-    D = 0.5 * so3.skew(dtheta)
-    P = P.at[_TH, :].add(_mm(D, P[_TH, :]))
-    P = P.at[:, _TH].add(_mm(P[:, _TH], _t(D)))
-    return _sym(P)
-
-
-class _UpdateInfo(NamedTuple):
-    predicted: Array
-    innovation: Array
-    innovation_cov: Array
-    nis: Array
-    applied: Array
-    gated: Array
-    invalid: Array
-    rejected: Array
-    log_likelihood: Array
-    velocity: Array
-    velocity_cov: Array
-    robust_weight: Array
-    source: SourceState
-
-
-def _radar_update(params: FilterParams, state: NavState, P: Array, source: SourceState, frame):
-    """One masked EKF update (robust, Joseph form, gate, reset); (state, P, source, info).
-
-    R_nom from `measurement_covariance`; R_k = D R_nom D with D = diag(sqrt(lambda_i)), the
-    per-axis noise scale; S = H P H^T + R_k, NIS = y^T S^-1 y. A frame is gated (hard gate)
-    when NIS > `gate_threshold`. Then, per axis, the robust (Huber) weight
-    w_i = max(1, e_i / c) with e_i = y_i^2 / S_ii (c = `robust_threshold`, a 1-dof chi-square
-    point) and a distrusted axis (`robust.update_source`) gets sigma x 1e3: the update uses
-    R = D' R_k D', D' = diag(sqrt(w_i) * (1 or 1e3)), so a frame far outside its covariance
-    moves the state by a bounded amount and a distrusted axis not at all. A frame whose every
-    axis is distrusted is "rejected" (not applied).
-    """
-    z, network_cov, valid, gyro = frame
-    dtype = P.dtype
-    alpha = params.network_cov_weight
-    cov_finite = jnp.all(jnp.isfinite(network_cov))
-    cov_safe = jnp.where(cov_finite, network_cov, jnp.eye(3, dtype=dtype))
-    z_finite = jnp.all(jnp.isfinite(z))
-    valid = valid & z_finite & (cov_finite | (alpha == 0))
-
-    predicted, H = _measurement_and_jacobian(params, state, gyro)
-    R_nom = _sym(measurement_covariance(params, cov_safe))
-    d = jnp.sqrt(source.noise_scale)
-    R_k = R_nom * (d[:, None] * d[None, :])
-    y = jnp.where(valid, z, predicted) - predicted
-    PHt = _mm(P, _t(H))  # (12, 3)
-    HPH = _sym(_mm(H, PHt))
-    S = _sym(HPH + R_k)
-    S_inv, _, pd = _spd3_inverse(S)
-    valid = valid & pd
-    y = jnp.where(valid, y, jnp.zeros_like(y))
-    nis = jnp.sum(y * _mv(S_inv, y))
-    gated = valid & (nis > params.gate_threshold)
-    use = valid & ~gated
-    s_diag = jnp.diagonal(S)
-    e = y * y / s_diag
-    source_new = update_source(
-        params, source, y, e, s_diag, jnp.diagonal(R_nom), jnp.diagonal(HPH), use
-    )
-    trusted = usable_axes(source_new)
-    rejected = use & ~jnp.any(trusted)
-    applied = use & jnp.any(trusted)
-    weight, factor = robust_factors(params, e, trusted, use)
-    R_k = R_k * (factor[:, None] * factor[None, :])
-    S = _sym(HPH + R_k)
-    S_inv, logdet, pd_r = _spd3_inverse(S)
-    applied = applied & pd_r
-    nis_r = jnp.sum(y * _mv(S_inv, y))
-
-    K = _mm(PHt, S_inv)  # (12, 3)
-    dx = jnp.where(applied, _mv(K, y), jnp.zeros((ERROR_STATE_DIM,), dtype=dtype))
-    # Joseph form (I - K H) P (I - K H)^T + K R K^T, with the products by (I - K H) taken as
-    # rank-3 corrections, A = (I - K H) P = P - K (P H^T)^T and A (I - K H)^T = A - (A H^T) K^T,
-    # instead of forming the dense 12x12 factor.
-    A = P - _mm(K, _t(PHt))
-    P_joseph = A - _mm(_mm(A, _t(H)), _t(K)) + _mm(_mm(K, R_k), _t(K))
-    P_post = _reset_covariance(_sym(P_joseph), dx[_TH])
-    # In float32 P's smallest eigenvalue (~1e-8 of its largest) is below rounding and a long
-    # run can end an update slightly indefinite; loading the diagonal by a few ulps keeps it
-    # positive definite (a relative change of 16 eps: 2e-6 in float32, 4e-15 in float64).
-    P_post = P_post + (16.0 * jnp.finfo(dtype).eps) * jnp.diag(jnp.diagonal(P_post))
-    P_new = jnp.where(applied, P_post, P)
-    state_new = inject_error(state, dx)
-    state_new = jax.tree_util.tree_map(
-        lambda new, old: jnp.where(applied, new, old), state_new, state
-    )
-
-    velocity, H_post = _measurement_and_jacobian(params, state_new, gyro)
-    log_lik = -0.5 * (nis_r + logdet + 3.0 * math.log(2.0 * math.pi))
-    info = _UpdateInfo(
-        predicted=predicted,
-        innovation=y,
-        innovation_cov=S,
-        nis=nis,
-        applied=applied,
-        gated=gated,
-        invalid=~valid,
-        rejected=rejected | (use & jnp.any(trusted) & ~pd_r),
-        log_likelihood=jnp.where(applied, log_lik, jnp.zeros_like(log_lik)),
-        velocity=velocity,
-        velocity_cov=_sym(_mm(_mm(H_post, P_new), _t(H_post))),
-        robust_weight=weight,
-        source=source_new,
-    )
-    return state_new, P_new, source_new, info
 
 
 # --- the filter ---------------------------------------------------------------------------------
@@ -571,7 +371,6 @@ class _Packing:
         return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-
 def _check_arguments(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> None:
     """Shapes and dtypes are static under jit, so these checks run once, at trace time."""
     if inputs.imu_timestamps.ndim != 1:
@@ -595,60 +394,57 @@ def _check_arguments(params: FilterParams, inputs: FilterInputs, init: FilterIni
                 )
 
 
-def run_filter(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> FilterOutputs:
-    """Run the error-state EKF over one sequence (pure; jit, vmap and grad it from outside).
+def run_filter(
+    params: FilterParams,
+    inputs: FilterInputs,
+    init: FilterInit,
+    *,
+    update: str = "ekf",
+    iekf_iterations: int = 3,
+    ukf_alpha: float = UKF_ALPHA,
+    ukf_beta: float = 2.0,
+    ukf_kappa: float = 0.0,
+) -> FilterOutputs:
+    """Run the error-state filter over one sequence (pure; jit, vmap and grad it from outside).
 
     Structure: an outer `lax.scan` over the J intervals of the schedule (the N + 1 intervals
     that radar stamps cut the IMU stream into, long ones split into chunks, `StepSchedule`);
     each interval propagates its K midpoint-rule steps (nominal state vectorised over the
     steps, covariance by an inner `lax.scan`) and ends with the masked radar update at the
-    radar frame's own stamp, or with none. See the module docstring for the equations.
+    radar frame's own stamp, or with none. See the module docstring for the equations and
+    `egovel_jax.ekf.updates` for the three updates.
 
     Args:
         params: FilterParams.
         inputs: FilterInputs from `make_filter_inputs` (or one row of `stack_filter_inputs`).
         init: FilterInit at the first IMU stamp (`init_from_groundtruth`, `init_from_data`).
+        update: "ekf" (the paper's), "iekf" (iterated) or "ukf" (unscented). Static, like
+            the options below (`UPDATE_OPTIONS`; `jit_filter` marks them so).
+        iekf_iterations: Gauss-Newton steps of "iekf" (1 is the EKF update).
+        ukf_alpha, ukf_beta, ukf_kappa: the scaled sigma points of "ukf".
 
     Returns:
-        FilterOutputs.
+        FilterOutputs (the same fields for every update).
 
     Raises:
-        ValueError: batched inputs (use `jax.vmap`), wrong state shapes, or mixed float dtypes.
+        ValueError: batched inputs (use `jax.vmap`), wrong state shapes, mixed float dtypes,
+            or an unknown update or bad update option.
     """
-    _check_arguments(params, inputs, init)
-    sched = inputs.schedule
-    dtype = init.P.dtype
-    num_radar = inputs.radar_timestamps.shape[0]
-
-    def interpolate(x, index, weight):
-        w = weight[..., None]
-        return (1.0 - w) * x[index] + w * x[index + 1]
-
-    # IMU readings at the slot midpoints (J, K, 3) and the gyro at the radar stamps (N, 3).
-    gyro_slots = interpolate(inputs.gyro, sched.slot_imu_index, sched.slot_imu_weight)
-    accel_slots = interpolate(inputs.accel, sched.slot_imu_index, sched.slot_imu_weight)
-    dt_slots = sched.slot_dt
-    gyro_radar = interpolate(inputs.gyro, sched.radar_imu_index, sched.radar_imu_weight)
-
-    def pad1(x, fill):
-        block = jnp.full((1,) + x.shape[1:], fill, dtype=x.dtype)
-        return jnp.concatenate([x, block], axis=0)
-
-    # The frame that closes each interval; intervals closed by none (`interval_frame` -1: the
-    # chunks inside a radar interval, the one after the last frame) get a dummy, invalid frame.
-    closing = jnp.where(sched.interval_frame >= 0, sched.interval_frame, num_radar)
-    frames = (
-        pad1(inputs.radar_velocity, 0.0)[closing],
-        jnp.concatenate([inputs.radar_covariance, jnp.eye(3, dtype=dtype)[None]], axis=0)[closing],
-        pad1(inputs.radar_valid, False)[closing],
-        pad1(gyro_radar, 0.0)[closing],
+    config = update_config(
+        update,
+        iekf_iterations=iekf_iterations,
+        ukf_alpha=ukf_alpha,
+        ukf_beta=ukf_beta,
+        ukf_kappa=ukf_kappa,
     )
-
-    source0 = initial_source_state(dtype) if init.source is None else init.source
+    _check_arguments(params, inputs, init)
+    xs = _interval_inputs(inputs, init.P.dtype)
+    source0 = initial_source_state(init.P.dtype) if init.source is None else init.source
+    # The carried source state is packed too: about 9 fewer copies per interval.
+    per_step, per_interval, source_packing = _Packing(1), _Packing(0), _Packing(0)
 
     def interval(carry, xs):
         state, P, source = carry
-        source = source_packing.unpack(source)
         gyro, accel, dt, frame = xs
         q_end, v_end, p_end, R_mid, f_W = _propagate_nominal(params, state, gyro, accel, dt)
         N6 = _transition_rows(R_mid, f_W, dt)
@@ -656,26 +452,62 @@ def run_filter(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> 
         P, P_diag = _propagate_covariance(P, N6, Qd)
         P = _sym(P)  # rounding makes the propagated P drift from symmetry; undo it per interval
         state = NavState(q_WI=q_end[-1], v_W=v_end[-1], p_W=p_end[-1], b_g=state.b_g, b_a=state.b_a)
-        state, P, source, info = _radar_update(params, state, P, source, frame)
-        per_step = per_step_packing.pack((q_end, v_end, p_end, P_diag))
-        source = source_packing.pack(source)
-        return (state, P, source), (per_step, per_interval_packing.pack((info, state, P)))
+        source = source_packing.unpack(source)
+        state, P, source, info = radar_update(params, state, P, source, frame, config)
+        ys = (per_step.pack((q_end, v_end, p_end, P_diag)), per_interval.pack((info, state, P)))
+        return (state, P, source_packing.pack(source)), ys
 
-    per_step_packing, per_interval_packing = _Packing(lead=1), _Packing(lead=0)
-    source_packing = _Packing(lead=0)  # the carried source state too: ~9 fewer copies per interval
-    (state_f, P_f, source_f), (slots, per_interval) = jax.lax.scan(
+    (state_f, P_f, source_f), (slots, intervals) = jax.lax.scan(
         # Under reverse-mode autodiff, recompute each interval's forward pass in the backward
         # pass instead of storing its ~250 intermediate arrays per interval: each stored array
         # costs a copy per step of the scan, which made the gradient twice as slow (and memory
         # would grow with the sequence). The forward pass is unchanged.
         jax.checkpoint(interval, policy=jax.checkpoint_policies.nothing_saveable),
         (init.state, init.P, source_packing.pack(source0)),
-        (gyro_slots, accel_slots, dt_slots, frames),
+        xs,
     )
-    source_f = source_packing.unpack(source_f)
-    q_s, v_s, p_s, Pd_s = per_step_packing.unpack(slots)
-    info, radar_state, radar_P = per_interval_packing.unpack(per_interval)
-    k = dt_slots.shape[1]
+    final = FilterInit(state=state_f, P=P_f, source=source_packing.unpack(source_f))
+    return _outputs(inputs, init, per_step.unpack(slots), per_interval.unpack(intervals), final)
+
+
+def _interval_inputs(inputs: FilterInputs, dtype):
+    """The scan's inputs per interval: IMU readings at the slot midpoints (J, K, 3), the slot
+    lengths (J, K) and the radar frame that closes the interval (velocity, covariance, valid,
+    gyro at its stamp); intervals closed by none (`interval_frame` -1: the chunks inside a
+    radar interval, the one after the last frame) get a dummy, invalid frame."""
+    sched = inputs.schedule
+    num_radar = inputs.radar_timestamps.shape[0]
+
+    def interpolate(x, index, weight):
+        w = weight[..., None]
+        return (1.0 - w) * x[index] + w * x[index + 1]
+
+    def pad1(x, fill):
+        block = jnp.full((1,) + x.shape[1:], fill, dtype=x.dtype)
+        return jnp.concatenate([x, block], axis=0)
+
+    gyro_radar = interpolate(inputs.gyro, sched.radar_imu_index, sched.radar_imu_weight)
+    closing = jnp.where(sched.interval_frame >= 0, sched.interval_frame, num_radar)
+    frames = (
+        pad1(inputs.radar_velocity, 0.0)[closing],
+        jnp.concatenate([inputs.radar_covariance, jnp.eye(3, dtype=dtype)[None]], axis=0)[closing],
+        pad1(inputs.radar_valid, False)[closing],
+        pad1(gyro_radar, 0.0)[closing],
+    )
+    return (
+        interpolate(inputs.gyro, sched.slot_imu_index, sched.slot_imu_weight),
+        interpolate(inputs.accel, sched.slot_imu_index, sched.slot_imu_weight),
+        sched.slot_dt,
+        frames,
+    )
+
+
+def _outputs(inputs: FilterInputs, init: FilterInit, slots, intervals, final) -> FilterOutputs:
+    """FilterOutputs from the scan's per-step (J, K, ..) and per-interval (J, ..) outputs."""
+    sched = inputs.schedule
+    q_s, v_s, p_s, Pd_s = slots
+    info, radar_state, radar_P = intervals
+    k = sched.slot_dt.shape[1]
     # Biases during interval j are the posterior biases of interval j - 1 (the initial ones for
     # j = 0); `radar_state` is still per interval here.
     bg_i = jnp.concatenate([init.state.b_g[None], radar_state.b_g[:-1]], axis=0)
@@ -696,11 +528,9 @@ def run_filter(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> 
         b_g=flat(s0.b_g, jnp.broadcast_to(bg_i[:, None, :], (bg_i.shape[0], k, 3))),
         b_a=flat(s0.b_a, jnp.broadcast_to(ba_i[:, None, :], (ba_i.shape[0], k, 3))),
     )
-    imu_P_diag = flat(jnp.diagonal(init.P), Pd_s)
-
     return FilterOutputs(
         imu_state=imu_state,
-        imu_P_diag=imu_P_diag,
+        imu_P_diag=flat(jnp.diagonal(init.P), Pd_s),
         radar_predicted=info.predicted,
         radar_innovation=info.innovation,
         radar_innovation_cov=info.innovation_cov,
@@ -717,5 +547,5 @@ def run_filter(params: FilterParams, inputs: FilterInputs, init: FilterInit) -> 
         radar_velocity=info.velocity,
         radar_velocity_cov=info.velocity_cov,
         log_likelihood=jnp.sum(info.log_likelihood),
-        final=FilterInit(state=state_f, P=P_f, source=source_f),
+        final=final,
     )

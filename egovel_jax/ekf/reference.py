@@ -1,4 +1,4 @@
-"""The same error-state EKF as `filter.run_filter`, as a plain NumPy loop over time.
+"""The same error-state filter as `filter.run_filter`, as a plain NumPy loop over time.
 
 It is the independent reference of the tests and the baseline of the benchmarks, so it is
 written the obvious way: one Python iteration per IMU step (split at radar stamps), dense 12x12
@@ -6,7 +6,10 @@ matrices, `np.linalg.inv`, a closed-form measurement Jacobian, and no vectorisat
 The equations are those of `egovel_jax.ekf.filter` (module docstring): global (world-frame)
 attitude error, midpoint-rule mechanisation (readings interpolated at the step midpoint),
 first-order Phi and Qd, Joseph-form update, chi-square gate, error reset with
-G = blockdiag(I + [dtheta/2]x, I, I, I).
+G = blockdiag(I + [dtheta/2]x, I, I, I). The iterated and unscented updates
+(`egovel_jax.ekf.updates`) are here too (`update=`): the iterated one with the chart Jacobian in
+closed form (through the SO(3) left Jacobian, where `run_filter` uses forward-mode autodiff),
+the unscented one with explicit sigma-point loops.
 
 Quaternions are xyzw here too.
 """
@@ -24,6 +27,7 @@ from egovel_jax.ekf.robust import (
     SourceState,
     initial_source_state,
 )
+from egovel_jax.ekf.updates import UKF_ALPHA
 
 __all__ = ["run_filter_reference", "measurement_jacobian_closed_form"]
 
@@ -73,6 +77,70 @@ def measurement_jacobian_closed_form(R_WI, v_W, R_IR, p_IR):
     return H
 
 
+def _left_jacobian(phi):
+    """J_l(phi) of SO(3): Exp(phi + d) = Exp(J_l(phi) d) Exp(phi) to first order in d."""
+    theta = math.sqrt(float(phi @ phi))
+    K = _skew(phi)
+    if theta < 1e-8:
+        return np.eye(3) + 0.5 * K
+    return (
+        np.eye(3)
+        + (1.0 - math.cos(theta)) / theta**2 * K
+        + (theta - math.sin(theta)) / theta**3 * K @ K
+    )
+
+
+def _measure(q, v, bg, gyro_r, R_IR, p_IR, dx):
+    """h(x (+) dx) and its Jacobian in dx (the chart of x), closed form.
+
+    With R' = Exp(dtheta) R: d(R'^T v') / d dtheta = R'^T [v']x J_l(dtheta).
+    """
+    R = _quat_to_matrix(_quat_mul(_quat_exp(dx[0:3]), q) / np.linalg.norm(q))
+    v_i, bg_i = v + dx[3:6], bg + dx[6:9]
+    z = R_IR.T @ (R.T @ v_i + np.cross(gyro_r - bg_i, p_IR))
+    H = measurement_jacobian_closed_form(R, v_i, R_IR, p_IR)
+    H[:, 0:3] = H[:, 0:3] @ _left_jacobian(dx[0:3])
+    return z, H
+
+
+def _prior(update, ukf, P, measure):
+    """(z^, P_xz, P_zz, H) before the frame's noise: linearised at dx = 0, or unscented."""
+    if update != "ukf":
+        zhat, H = measure(np.zeros(12))
+        return zhat, P @ H.T, H @ P @ H.T, H
+    alpha, beta, kappa = ukf
+    n = 12
+    lam = alpha**2 * (n + kappa) - n
+    L = np.linalg.cholesky((n + lam) * P)  # raises LinAlgError where P is not definite
+    sigmas = [np.zeros(n)] + [L[:, i] for i in range(n)] + [-L[:, i] for i in range(n)]
+    wm = np.full(2 * n + 1, 0.5 / (n + lam))
+    wc = wm.copy()
+    wm[0] = lam / (n + lam)
+    wc[0] = wm[0] + 1.0 - alpha**2 + beta
+    zs = np.array([measure(s)[0] for s in sigmas])
+    zhat = wm @ zs
+    dz = zs - zhat
+    P_xz = sum(w * np.outer(s, d) for w, s, d in zip(wc, sigmas, dz, strict=True))
+    P_zz = sum(w * np.outer(d, d) for w, d in zip(wc, dz, strict=True))
+    return zhat, P_xz, P_zz, None
+
+
+def _correct(update, iterations, P, z, y, Rk, S, prior, measure):
+    """dx and P+ (before the reset) of the update (`egovel_jax.ekf.updates`), the plain way."""
+    zhat, P_xz, _, H = prior
+    K = P_xz @ np.linalg.inv(S)
+    dx = K @ y
+    if update == "ukf":
+        return dx, P - K @ S @ K.T
+    if update == "iekf":
+        for _ in range(iterations - 1):
+            z_i, H = measure(dx)
+            K = P @ H.T @ np.linalg.inv(H @ P @ H.T + Rk)
+            dx = K @ (z - z_i + H @ dx)
+    IKH = np.eye(12) - K @ H
+    return dx, IKH @ P @ IKH.T + K @ Rk @ K.T
+
+
 def run_filter_reference(
     params: FilterParams,
     imu_timestamps,
@@ -84,11 +152,19 @@ def run_filter_reference(
     radar_valid,
     init: FilterInit,
     imu_valid=None,
+    *,
+    update: str = "ekf",
+    iekf_iterations: int = 3,
+    ukf_alpha: float = UKF_ALPHA,
+    ukf_beta: float = 2.0,
+    ukf_kappa: float = 0.0,
 ) -> FilterOutputs:
-    """Run the filter step by step in float64. Arguments as `make_filter_inputs` (raw streams).
+    """Run the filter step by step in float64. Arguments as `make_filter_inputs` (raw streams)
+    and the update options of `run_filter`.
 
     Returns a `FilterOutputs` of float64 NumPy arrays with the same meaning as `run_filter`'s.
     """
+    kind, ukf = update, (ukf_alpha, ukf_beta, ukf_kappa)  # `update` is the frame's function below
     f = np.dtype(np.float64)
     p = {k: np.asarray(v, dtype=f) for k, v in params._asdict().items()}
     t = np.asarray(imu_timestamps, dtype=np.float64)
@@ -205,14 +281,21 @@ def run_filter_reference(
         cov_ok = bool(np.all(np.isfinite(cov)))
         valid = rvalid[j] and in_span and bool(np.all(np.isfinite(z)))
         valid = valid and (cov_ok or alpha == 0)
-        zhat = h(gyro_r)
-        H = measurement_jacobian_closed_form(_quat_to_matrix(q), v, R_IR, p_IR)
+
+        def measure(dx):
+            return _measure(q, v, bg, gyro_r, R_IR, p_IR, dx)
+
+        try:
+            prior = _prior(kind, ukf, P, measure)
+        except np.linalg.LinAlgError:  # the unscented update needs a Cholesky factor of P
+            prior, valid = _prior("ekf", ukf, P, measure), False
+        zhat, _, HPH, _ = prior
         cov_use = cov if cov_ok else np.eye(3, dtype=f)
         Rk = (1 - alpha) * p["measurement_covariance"] + alpha * p["network_cov_scale"] * cov_use
         R_nom = 0.5 * (Rk + Rk.T)
         D = np.diag(np.sqrt(lam))
         Rk = D @ R_nom @ D
-        S = H @ P @ H.T + Rk
+        S = HPH + Rk
         S = 0.5 * (S + S.T)
         try:
             np.linalg.cholesky(S)
@@ -227,7 +310,6 @@ def run_filter_reference(
         if use:
             # Per axis: covariance matching for the noise scale, the health average with
             # hysteresis and the failure offset, then the Huber weight.
-            HPH = H @ P @ H.T
             g, cap, beta = p["health_rate"], p["health_nis_cap"], p["noise_adapt_rate"]
             factor = np.ones(3, f)
             for i in range(3):
@@ -266,15 +348,12 @@ def run_filter_reference(
                 factor[i] = math.sqrt(weight[i]) * (1.0 if usable[i] else DISTRUST_SIGMA)
             Rk = np.diag(factor) @ Rk @ np.diag(factor)
             used[0] += 1
-            S = H @ P @ H.T + Rk
+            S = HPH + Rk
             S = 0.5 * (S + S.T)
         rejected = use and not any(usable)
         applied = use and any(usable)
         if applied:
-            K = P @ H.T @ np.linalg.inv(S)
-            dx = K @ y
-            IKH = np.eye(12, dtype=f) - K @ H
-            P = IKH @ P @ IKH.T + K @ Rk @ K.T
+            dx, P = _correct(kind, iekf_iterations, P, z, y, Rk, S, prior, measure)
             P = 0.5 * (P + P.T)
             G = np.eye(12, dtype=f)
             G[0:3, 0:3] += 0.5 * _skew(dx[0:3])
