@@ -455,10 +455,37 @@ def run_methods(
     return {m: out_est[m] for m in order}
 
 
-def summarise(estimates: dict[str, MethodEstimate], truth: np.ndarray) -> dict:
+def pose_target(seq: coloradar.Sequence) -> np.ndarray:
+    """The pose-derived target: what real data can be scored against (docs/design.md §5, §8).
+
+    The 10 Hz base poses through the ground-truth smoothing spline (`groundtruth`), moved to the
+    radar by the calib's T_base_cascade and evaluated at the radar stamps, in the radar frame:
+    `dataset.target_velocity(seq, "poses")`, the same target a real sequence is trained and
+    scored on. Frames the poses do not cover are NaN (not scored).
+    """
+    v, ok, _ = target_velocity(seq, "poses")
+    return np.where(ok[:, None], v, np.nan)
+
+
+def summarise(
+    estimates: dict[str, MethodEstimate],
+    truth: np.ndarray,
+    poses: np.ndarray | None = None,
+) -> dict:
+    """Per method: `metrics.error_metrics` (and `uncertainty_metrics` where it has a covariance)
+    against `truth`, plus `mse_poses`, `mae_poses` and `frames_poses` against the pose-derived
+    target `poses` (`pose_target`) when given.
+
+    On simulated data `truth` is the simulator's exact velocity and the two columns differ by
+    the pose target's own error (the spline's low-pass of the motion, the SLAM noise, and what
+    the calib files do not say); on real data both are the poses and `mae_poses` equals `mae`.
+    """
     out = {}
     for name, e in estimates.items():
         m = metrics.error_metrics(e.velocity, truth)
+        if poses is not None:
+            p = metrics.error_metrics(e.velocity, poses)
+            m |= {"mse_poses": p["mse"], "mae_poses": p["mae"], "frames_poses": p["frames"]}
         if e.covariance is not None:
             m |= metrics.uncertainty_metrics(e.velocity, e.covariance, truth)
         out[name] = m
@@ -528,6 +555,7 @@ def fuse_sequence(
     model = load_trained_model(run_dir)
     truth, truth_ok, target_source = target_velocity(seq)
     truth = np.where(truth_ok[:, None], truth, np.nan)
+    poses = truth if target_source == "poses" else pose_target(seq)
     net_mean, net_cov = network_predictions(
         seq, model, batch_size=cfg.batch_size, progress=progress
     )
@@ -547,7 +575,10 @@ def fuse_sequence(
         "imu_preset": imu_preset(cfg.imu).name,
         "conventions": seq.calib.conventions.to_dict(),
         "source_noise": {"origin": noise.origin, **dataclasses.asdict(noise)},
-        "methods": summarise(estimates, truth),
+        "methods": summarise(estimates, truth, poses),
+        # How far the pose-derived target itself is from the scoring target (zero on real
+        # data, where the two are the same): the floor under every method's mae_poses.
+        "pose_target": metrics.error_metrics(poses, truth),
     }
     summary["init_source"] = reports.pop("init_source")
     summary["init_velocity_std"] = reports.pop("init_velocity_std")
@@ -564,11 +595,13 @@ def fuse_sequence(
 
 def format_table(summary: dict) -> str:
     """The per-method MSE/MAE table printed by `experiments.fuse`."""
+    poses = all("mae_poses" in m for m in summary["methods"].values())
     lines = [
         f"{summary['sequence']} ({summary['source']}, target from {summary['target_source']},"
         f" {summary['frames_scored']} frames)",
         f"{'method':24s} {'MSE x':>8s} {'MSE y':>8s} {'MSE z':>8s} "
-        f"{'MAE x':>8s} {'MAE y':>8s} {'MAE z':>8s}",
+        f"{'MAE x':>8s} {'MAE y':>8s} {'MAE z':>8s}"
+        + (f" {'MAEp x':>8s} {'MAEp y':>8s} {'MAEp z':>8s}" if poses else ""),
     ]
     for name, m in summary["methods"].items():
         lines.append(
@@ -576,5 +609,8 @@ def format_table(summary: dict) -> str:
             + " ".join(f"{v:8.4f}" for v in m["mse"])
             + " "
             + " ".join(f"{v:8.4f}" for v in m["mae"])
+            + ("".join(f" {v:8.4f}" for v in m["mae_poses"]) if poses else "")
         )
+    if poses:
+        lines.append("MAEp: against the pose-derived target (10 Hz poses through the spline)")
     return "\n".join(lines)

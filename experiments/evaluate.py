@@ -6,6 +6,12 @@
 Writes OUT/table.md (laid out like Table II: MSE and MAE per axis and mean sigma, with the paper's
 Coloradar numbers beside ours, labelled as the paper's), OUT/table.csv, OUT/summary.json, and per
 sequence the `experiments.fuse` outputs plus a calibration plot. Every row names its data source.
+
+Every method carries two MAEs: `mae` against the scoring target (the simulator's exact velocity
+on simulated data, the poses on real data) and `mae_poses` against the pose-derived target (the
+10 Hz poses through the ground-truth spline, as real data is scored; `fusion.pose_target`). On
+real data the two are equal; on simulated data their difference is the pose target's own error,
+which `summary.json` gives per sequence as `pose_target`.
 """
 
 from __future__ import annotations
@@ -74,6 +80,7 @@ def run(args: EvaluateArgs) -> dict:
                     "frames": m["frames"],
                     "mse": m["mse"],
                     "mae": m["mae"],
+                    "mae_poses": m.get("mae_poses"),
                     "mean_sigma": m.get("mean_sigma"),
                     "nll": m.get("nll"),
                     "coverage_1sigma": m.get("coverage_1sigma"),
@@ -104,6 +111,9 @@ def run(args: EvaluateArgs) -> dict:
                 "mae_x",
                 "mae_y",
                 "mae_z",
+                "mae_poses_x",
+                "mae_poses_y",
+                "mae_poses_z",
                 "sigma_x",
                 "sigma_y",
                 "sigma_z",
@@ -125,6 +135,7 @@ def run(args: EvaluateArgs) -> dict:
                     r["frames"],
                     *r["mse"],
                     *r["mae"],
+                    *(r["mae_poses"] or [""] * 3),
                     *(r["mean_sigma"] or [""] * 3),
                     r["nll"] or "",
                     *(r["coverage_1sigma"] or [""] * 3),
@@ -137,11 +148,14 @@ def run(args: EvaluateArgs) -> dict:
         f"Checkpoint `{args.checkpoint}`. MSE in (m/s)^2, MAE and mean sigma in m/s, radar "
         "frame, at radar stamps. Rows marked *paper* are the paper's numbers on real Coloradar "
         "(CV-RDCNet + EKF (v_m), MAE only), for comparison; every other row was computed here, "
-        "on the data source given.",
+        "on the data source given. MAE is against the scoring target (simulated data: the "
+        "simulator's exact velocity; real data: the poses), MAE poses against the pose-derived "
+        "target (the 10 Hz poses through the ground-truth spline), as real data is scored.",
         "",
         "| sequence | source | method | frames | MSE x | MSE y | MSE z | MAE x | MAE y | MAE z "
+        "| MAE poses x | MAE poses y | MAE poses z "
         "| sigma x | sigma y | sigma z | 1-sigma cov. (mean) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         cov = f"{np.mean(r['coverage_1sigma']):.2f}" if r["coverage_1sigma"] else ""
@@ -150,6 +164,7 @@ def run(args: EvaluateArgs) -> dict:
             + " | ".join(
                 _fmt(r["mse"])
                 + _fmt(r["mae"])
+                + (_fmt(r["mae_poses"]) if r["mae_poses"] else [""] * 3)
                 + (_fmt(r["mean_sigma"]) if r["mean_sigma"] else [""] * 3)
             )
             + f" | {cov} |"
@@ -157,7 +172,8 @@ def run(args: EvaluateArgs) -> dict:
         if r["method"] == "cvrdcnet_ekf_vm" and r["sequence"] in PAPER_MAE:
             md.append(
                 f"| {r['sequence']} | *paper (Coloradar)* | cvrdcnet_ekf_vm | | | | | "
-                + " | ".join(_fmt(PAPER_MAE[r["sequence"]]))
+                # Real data is scored against its poses: the paper's MAE is both columns.
+                + " | ".join(_fmt(PAPER_MAE[r["sequence"]]) * 2)
                 + " | | | | |"
             )
     (args.out / "table.md").write_text("\n".join(md) + "\n")
