@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from test_ekf_trajectory import P_IMU_RADAR, R_IMU_RADAR, filter_params, radar_readings, simulate
 
 from egovel_jax import ekf
+from egovel_jax.ekf.model import measurement_in_chart
 from egovel_jax.ekf.reference import run_filter_reference
 from egovel_jax.ekf.updates import UKF_ALPHA, UpdateConfig, radar_update, unscented_weights
 
@@ -34,6 +35,7 @@ CONFIGS = {
 
 def h_np(q, v, b_g, gyro, dx):
     """z = R_IR^T (R^T v + (gyro - b_g) x p_IR) at x (+) dx, with scipy's rotations."""
+    q, v, b_g, gyro, dx = (np.array(x, dtype=np.float64) for x in (q, v, b_g, gyro, dx))
     R = Rotation.from_rotvec(dx[0:3]).as_matrix() @ Rotation.from_quat(q).as_matrix()
     w = gyro - b_g - dx[6:9]
     return R_IMU_RADAR.T @ (R.T @ (v + dx[3:6]) + np.cross(w, P_IMU_RADAR))
@@ -176,6 +178,25 @@ def test_iterated_update_converges_where_the_ekf_linearisation_fails(x64):
     assert dist[-1] < 1e-6 * np.linalg.norm(dx_map), dist
     assert costs[1] < 1e-3 * costs[0], costs
     assert errors[0] > 0.5 and errors[1] < 1e-2 * errors[0], errors
+
+
+def test_chart_jacobian_in_closed_form_is_the_autodiff_one(x64, rng):
+    """The iterated update's H_i = d h(x (+) dx) / d dx (closed form through J_l) against
+    forward-mode autodiff of h(x (+) dx), from dx = 0 (the Taylor branch) to 70 deg; and its
+    h against scipy's rotations."""
+    params = filter_params()
+    state, _, frame, _ = _case(5)
+    gyro = frame[3]
+    chart = jax.jit(lambda d: measurement_in_chart(params, state, gyro, d), compiler_options=OPTS)
+    autodiff = jax.jit(
+        jax.jacfwd(lambda d: ekf.measurement_model(params, ekf.inject_error(state, d), gyro)),
+        compiler_options=OPTS,
+    )
+    for scale in (0.0, 1e-4, 1e-2, 0.3, 1.2):
+        dx = jnp.asarray(rng.normal(size=12) * scale)
+        z, H = chart(dx)
+        np.testing.assert_allclose(H, autodiff(dx), atol=1e-12)
+        np.testing.assert_allclose(z, h_np(state.q_WI, state.v_W, state.b_g, gyro, dx), atol=1e-12)
 
 
 def test_one_iteration_is_the_ekf_update_bit_for_bit(x64):

@@ -29,6 +29,8 @@ __all__ = [
     "NavState",
     "measurement_model",
     "measurement_and_jacobian",
+    "measurement_in_chart",
+    "left_jacobian",
     "measurement_jacobian",
     "measurement_covariance",
     "inject_error",
@@ -102,6 +104,30 @@ def measurement_and_jacobian(params: FilterParams, state: NavState, gyro: Array)
     lever = _mm(R_IR_t, so3.skew(params.p_imu_radar))
     H = jnp.concatenate([_mm(A, so3.skew(state.v_W)), A, lever, jnp.zeros_like(A)], axis=-1)
     return z, H
+
+
+def left_jacobian(phi: Array) -> Array:
+    """J_l(phi) of SO(3), Exp(phi + d) = Exp(J_l(phi) d) Exp(phi) to first order in d:
+    I + (1 - cos t) / t^2 [phi]x + (t - sin t) / t^3 [phi]x^2, t = |phi|.
+
+    Below t^2 = 1e-4 the two ratios are their Taylor series to t^4 (truncation under 1e-12;
+    the closed forms lose digits there and divide by 0 at 0, which `jax.grad` would see).
+    """
+    t_sq = jnp.sum(phi * phi)
+    small = t_sq < 1e-4
+    t = jnp.sqrt(jnp.where(small, jnp.ones_like(t_sq), t_sq))
+    a = jnp.where(small, 0.5 - t_sq / 24.0 + t_sq * t_sq / 720.0, (1.0 - jnp.cos(t)) / (t * t))
+    b = jnp.where(small, 1.0 / 6.0 - t_sq / 120.0 + t_sq * t_sq / 5040.0, (t - jnp.sin(t)) / t**3)
+    K = so3.skew(phi)
+    return jnp.eye(3, dtype=phi.dtype) + a * K + b * _mm(K, K)
+
+
+def measurement_in_chart(params: FilterParams, state: NavState, gyro: Array, dx: Array):
+    """h(x (+) dx) and its Jacobian in dx, (3,), (3, 12): the closed-form H at x (+) dx with its
+    attitude block times J_l(dtheta) (d(Exp(dtheta) R) = [J_l d]x Exp(dtheta) R)."""
+    z, H = measurement_and_jacobian(params, inject_error(state, dx), gyro)
+    attitude = _mm(H[:, _TH], left_jacobian(dx[_TH]))
+    return z, jnp.concatenate([attitude, H[:, 3:]], axis=-1)
 
 
 def measurement_covariance(params: FilterParams, network_cov: Array) -> Array:

@@ -46,6 +46,7 @@ from egovel_jax.ekf.model import (
     inject_error,
     measurement_and_jacobian,
     measurement_covariance,
+    measurement_in_chart,
     reset_covariance,
 )
 from egovel_jax.ekf.params import FilterParams
@@ -175,22 +176,19 @@ def _iterate(params, state, P, gyro, z, prior: _Prior, R, S_inv, iterations: int
     """The iterated update: (dx, P+) after `iterations` Gauss-Newton steps (module docstring).
 
     The first step is the EKF's (its gain from the prior's S, already robust-weighted); each
-    later one relinearises h in the chart of x^- at the current iterate by forward-mode
-    autodiff. A step whose S is not positive definite keeps the previous iterate. The later
-    steps are a `fori_loop` (a scan: reverse-differentiable), so the compiled program does not
-    grow with `iterations`.
+    later one relinearises h in the chart of x^- at the current iterate, in closed form
+    (`model.measurement_in_chart`; by `jax.jacfwd` the filter's gradient took a third longer).
+    A step whose S is not positive definite keeps the previous iterate. The later steps are a
+    `fori_loop` (a scan: reverse-differentiable), so the compiled program does not grow with
+    `iterations`.
     """
     PHt = prior.cross_cov
     K = _mm(PHt, S_inv)
     dx = _mv(K, z - prior.predicted)
 
-    def h(d):
-        y = measurement_and_jacobian(params, inject_error(state, d), gyro)[0]
-        return y, y
-
     def step(_, carry):
         dx, PHt, H, K = carry
-        H_i, h_i = jax.jacfwd(h, has_aux=True)(dx)
+        h_i, H_i = measurement_in_chart(params, state, gyro, dx)
         PHt_i = _mm(P, _t(H_i))
         S_i_inv, _, pd = _spd3_inverse(_sym(_mm(H_i, PHt_i) + R))
         K_i = _mm(PHt_i, S_i_inv)
