@@ -266,8 +266,11 @@ def test_unscented_gradient_under_vmap_equals_the_unbatched_calls(x64):
 
 @pytest.fixture(scope="module")
 def short_sequences():
-    """Two 2 s sequences (10 radar frames each) with the filter started 0.3 rad off in tilt."""
+    """Two 2 s sequences (10 radar frames each) with the filter started 0.3 rad off in tilt and
+    one outlying frame each (1 m/s off in one axis: its Huber weight is well above 1)."""
     seqs = [simulate(2.0, radar_std=0.05, seed=s, b_g0=(0.002, 0.0, -0.001)) for s in (1, 2)]
+    for s in seqs:
+        s.z[6, 1] += 1.0
     tilt = Rotation.from_rotvec([0.25, -0.15, 0.0])
     starts = [
         ((tilt * Rotation.from_quat(s.truth_imu.q[0])).as_quat(), s.truth_imu.v_W[0]) for s in seqs
@@ -304,6 +307,8 @@ def test_each_update_in_the_vmapped_filter_matches_the_numpy_reference(x64, shor
         np.testing.assert_allclose(out_b.radar_velocity[i, :n], ref.radar_velocity, atol=1e-10)
         np.testing.assert_allclose(out_b.radar_P[i, :n], ref.radar_P, rtol=1e-8, atol=1e-14)
         np.testing.assert_array_equal(out_b.radar_applied[i, :n], ref.radar_applied)
+        assert ref.radar_robust_weight[6, 1] > 2.0
+        np.testing.assert_allclose(out_b.radar_robust_weight[i, :n], ref.radar_robust_weight)
         err = ref.radar_velocity[-5:] - radar_readings(seq.truth_radar)[-5:]
         assert np.sqrt(np.mean(err**2)) < 0.06
 
