@@ -1,9 +1,9 @@
-"""The simulator's FMCW TDM-MIMO signal model and receiver (DESIGN 3, 9).
+"""The simulator's FMCW TDM-MIMO signal model and receiver (docs/design.md §3, §9).
 
-References: a direct per-sample evaluation of the DESIGN 3 formula, the radar module's cube and
-calibration (written and read back through the calib files), the closed-form bins of a point
-target (range c fs / 2 S N per bin, Doppler aliasing at +-lambda_D / 4 T_loop, lambda_D the
-wavelength at the centre of the sampled sweep, f0 + S N / 2 fs).
+References: a direct per-sample evaluation of the docs/design.md §3 formula, the radar module's
+cube and calibration (written and read back through the calib files), the closed-form bins of a
+point target (range c fs / 2 S N per bin, Doppler aliasing at +-lambda_D / 4 T_loop, lambda_D
+the wavelength at the centre of the sampled sweep, f0 + S N / 2 fs).
 """
 
 import numpy as np
@@ -31,7 +31,8 @@ L, M, Q, N = GEOM.num_loops, GEOM.num_tx, GEOM.num_rx, GEOM.num_samples
 
 
 def direct_formula(path_length, amp, u_tx, u_rx, per_slot_beat: bool):
-    """DESIGN 3 sample by sample: beat tone, Doppler phase at each chirp start, array phase.
+    """docs/design.md §3 sample by sample: beat tone, Doppler phase at each chirp start, array
+    phase.
 
     per_slot_beat=True uses each chirp's own path length in the beat tone (the exact formula);
     False the simulator's documented approximation: the loop-mean length in the beat tone plus
@@ -147,7 +148,7 @@ def _expected_bins(position, platform_velocity, cube_config):
     u = p / np.linalg.norm(p)
     r = np.linalg.norm(p)
     radial = -u @ np.asarray(platform_velocity, float)  # range rate, receding > 0
-    lam = C / WF.start_frequency  # array phase: DESIGN 3's lambda = c / f0
+    lam = C / WF.start_frequency  # array phase: docs/design.md §3's lambda = c / f0
     # Doppler: the range peak's phase follows the centre of the sampled sweep, f0 + S N / 2 fs.
     lam_d = C / (WF.start_frequency + WF.frequency_slope * N / (2 * WF.adc_sample_frequency))
     range_bin = int(round(r / WF.range_resolution))
@@ -199,7 +200,7 @@ def test_point_scatterer_peaks_at_theoretical_bins(tmp_path, position, velocity)
 
 
 def test_three_metres_per_second_alias_value():
-    # Unambiguous +-lambda_D / (4 T_loop) = +-1.995 m/s (DESIGN 3's 2.02 uses c / f0);
+    # Unambiguous +-lambda_D / (4 T_loop) = +-1.995 m/s (docs/design.md §3's 2.02 uses c / f0);
     # -3 m/s (closing) appears at -3 + 2 v_max ~ +0.99 m/s.
     v_max = WF.max_unambiguous_velocity
     assert v_max == pytest.approx(1.995, abs=0.002)
@@ -239,7 +240,7 @@ def test_receiver_errors_are_the_inverse_of_the_design_correction(tmp_path):
     np.testing.assert_allclose(corr * RECEIVER_MODEL.error_factor(), 1.0, atol=1e-12)
     assert np.ptp(np.abs(RECEIVER_MODEL.gain)) > 0.3  # real gain errors, not identity
     assert np.ptp(RECEIVER_MODEL.frequency_offset) > 0.3  # and frequency errors of ~1 bin
-    # The calibration was measured with another chirp: DESIGN 3's scaling is exercised.
+    # The calibration was measured with another chirp: docs/design.md §3's scaling is exercised.
     assert disk.phase_frequency.frequency_slope != disk.waveform.frequency_slope
     # Coupling: the file holds the windowed range FFT of the leakage the signal carries.
     win = window(CubeConfig().range_window, N)

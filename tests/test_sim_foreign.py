@@ -1,5 +1,5 @@
-"""The simulator's variations (DESIGN 9, 12): IMU grade, mounting, ADC level, scene density,
-and the foreign configuration that differs from the default in all of them."""
+"""The simulator's variations (docs/design.md §9, §12): IMU grade, mounting, ADC level, scene
+density, and the foreign configuration that differs from the default in all of them."""
 
 import numpy as np
 import pytest
@@ -10,7 +10,7 @@ from egovel_jax.sim import GRAVITY, SequenceSimulator, SimConfig, read_truth, si
 from egovel_jax.sim.calib import IMU_MOUNTINGS, ensure_calib, sim_transforms, simulated_calib
 from egovel_jax.sim.imu import ImuNoise
 
-#: What a foreign set must change (DESIGN 12), besides the radar sign conventions.
+#: What a foreign set must change (docs/design.md §12), besides the radar sign conventions.
 VARIED = ("seed", "adc_scale", "imu_grade", "imu_mounting", "scene_density")
 
 

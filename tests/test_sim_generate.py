@@ -1,4 +1,7 @@
-"""Simulated sequences on disk: the Coloradar layout, read back by the real reader (DESIGN 3, 9)."""
+"""Simulated sequences on disk: the Coloradar layout, read back by the real reader.
+
+docs/design.md §3 (the layout), §9 (the simulator).
+"""
 
 import numpy as np
 import pytest

@@ -1,7 +1,7 @@
-"""The simulated IMU against the simulated ground truth (DESIGN 7 mechanisation, DESIGN 9).
+"""The simulated IMU against the simulated ground truth (docs/design.md §7 mechanisation, §9).
 
 The reference is an independent 4th-order integration (RK4 on the quaternion, velocity and
-position, measurements interpolated by cubic splines) of the DESIGN 7 equations
+position, measurements interpolated by cubic splines) of the docs/design.md §7 equations
 q' = 1/2 q (x) (0, w), v' = R f - g_W, p' = v from the true initial state.
 """
 

@@ -1,4 +1,7 @@
-"""Scenes and per-frame paths: geometry, clutter density, strengths, movers, ghosts (DESIGN 9)."""
+"""Scenes and per-frame paths: geometry, clutter density, strengths, movers, ghosts.
+
+docs/design.md §9.
+"""
 
 import numpy as np
 import pytest
@@ -119,7 +122,9 @@ def test_mine_has_multipath_ghosts(sims):
     direct = 2 * np.linalg.norm(fp.position[g] - radar, axis=1)
     assert np.all(fp.path_length[g, mid] > direct - 1e-6)  # a detour, never a shortcut
     assert np.abs(fp.amplitude[g]).max() < np.abs(fp.amplitude[~g]).max()
-    assert sims["outdoors_run0"].frame_paths(10).ghost.sum() == 0
+    # Where a place has no mirror there is no ghost: the rooms (outdoors the ground is one now,
+    # tests/test_sim_realism.py).
+    assert sims["arpg_lab_run0"].frame_paths(10).ghost.sum() == 0
     off = SequenceSimulator("edgar_army_run5", SimConfig(duration=3.0, multipath=False))
     assert off.frame_paths(5).ghost.sum() == 0
 

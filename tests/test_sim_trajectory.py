@@ -1,4 +1,4 @@
-"""Simulated trajectories and routes: analytic derivatives, motion character (DESIGN 9).
+"""Simulated trajectories and routes: analytic derivatives, motion character (docs/design.md §9).
 
 Finite differences of the evaluated poses are the independent reference for the closed-form
 velocity, acceleration, angular rate and angular acceleration.

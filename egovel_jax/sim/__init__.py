@@ -1,4 +1,4 @@
-"""Synthetic Coloradar sequences, written in the real layout (DESIGN 9).
+"""Synthetic Coloradar sequences, written in the real layout (docs/design.md §9).
 
 The simulator is the embedded default when real Coloradar is absent. It aims to make the learning
 problem as hard as the real one for the right physical reasons: an FMCW TDM-MIMO signal model of

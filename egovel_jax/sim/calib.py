@@ -1,4 +1,4 @@
-"""The simulated set's calibration: channel errors, coupling, extrinsics (DESIGN 3 and 9).
+"""The simulated set's calibration: channel errors, coupling, extrinsics (docs/design.md §3 and §9).
 
 One calibration serves the whole simulated set (as one `calib/` folder serves real Coloradar),
 deterministic from `CALIB_SEED`. The receiver errors the simulator applies to the signal are
@@ -9,7 +9,7 @@ exactly those written to the files, so the preprocessing's calibration inverts t
 - frequency: F[m, q] in FFT bins *at the calibration's slope and sampling rate*, from a per-chip
   and per-channel path delay: F = S_cal dtau N / fs_cal + the bin of the calibration target. The
   calibration was measured with another chirp (`CALIBRATION_SLOPE`, `CALIBRATION_SAMPLING_RATE`),
-  so DESIGN 3's scaling `(slope / cal_slope)(cal_fs / fs)` is exercised;
+  so docs/design.md §3's scaling `(slope / cal_slope)(cal_fs / fs)` is exercised;
 - coupling: TX->RX leakage (a few tones at 5-35 cm: board traces and the radome) and a small DC
   offset per channel, constant over chirps. The file holds its range FFT *with the range window
   of the default cube* (`egovel_jax.radar.CubeConfig().range_window`): the preprocessing

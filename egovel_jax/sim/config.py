@@ -1,8 +1,9 @@
-"""What a simulated sequence holds and which error sources are on (`SimConfig`, DESIGN 9, 12).
+"""What a simulated sequence holds and which error sources are on (`SimConfig`).
 
-`SimConfig()` is the default simulated set's configuration; `SimConfig.foreign()` a second one,
-unlike it in each way DESIGN 12 lists; `SimConfig.noiseless()` the default with every random
-error off. `generate` simulates and writes sequences from it.
+See docs/design.md §9, §12 and docs/simulator.md. `SimConfig()` is the default simulated set's
+configuration; `SimConfig.foreign()` a second one, unlike it in each way docs/design.md §12
+lists; `SimConfig.noiseless()` the default with every random error off. `generate` simulates
+and writes sequences from it.
 """
 
 from __future__ import annotations
@@ -31,7 +32,11 @@ class SimConfig(NamedTuple):
         imu_noise: IMU white noise, biases, bias random walk and vibration.
         gt_noise: SLAM-sized pose errors on the written ground truth.
         stamp_jitter: jitter on all stamps.
-        moving_objects, multipath: scene content.
+        moving_objects, multipath: scene content: moving objects (ambient and met ahead of
+            and across the platform, `movers`); multipath ghosts off the place's mirrors
+            (walls in the mine and the hallways, the floor or ground everywhere but the rooms).
+        clutter_floor: a share of the path budget stands in for the weak direct echoes it
+            leaves out (`paths`, module docstring).
         radar: radar-equation and culling constants.
         radar_rate, imu_rate, gt_rate: Hz.
         conventions: the radar's sign conventions and I/Q order in the written ADC frames
@@ -60,6 +65,7 @@ class SimConfig(NamedTuple):
     stamp_jitter: bool = True
     moving_objects: bool = True
     multipath: bool = True
+    clutter_floor: bool = True
     radar: RadarModel = RadarModel()
     radar_rate: float = 5.0
     imu_rate: float = 200.0
@@ -72,7 +78,7 @@ class SimConfig(NamedTuple):
 
     @classmethod
     def foreign(cls, **overrides) -> SimConfig:
-        """A second simulator configuration, unlike the default in each way DESIGN 12 lists.
+        """A second simulator configuration, unlike the default in each way of docs/design.md §12.
 
         ADC level x10 (no clipping yet at this level: the default's peak, the board coupling,
         is ~700 counts, so clipping starts near x47), a consumer-grade IMU, the IMU mounted on
@@ -86,7 +92,7 @@ class SimConfig(NamedTuple):
             imu_grade="consumer",
             imu_mounting="rotated",
             scene_density=0.5,
-            # Another board's azimuth array phase sign (DESIGN 3: a calibration parameter).
+            # Another board's azimuth array phase sign (docs/design.md §3: a calibration parameter).
             conventions=RadarConventions(array_phase_sign=-1),
         )
         kw.update(overrides)

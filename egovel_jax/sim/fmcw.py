@@ -1,4 +1,4 @@
-"""FMCW TDM-MIMO ADC synthesis for the cascade radar (DESIGN 3 signal convention, DESIGN 9).
+"""FMCW TDM-MIMO ADC synthesis for the cascade radar (docs/design.md §3 signal convention, §9).
 
 A propagation path k leaves the radar along unit direction u_tx,k, returns along u_rx,k (both in
 the radar frame; equal for a direct echo, different for a multipath ghost) and has total length
@@ -12,7 +12,7 @@ it contributes
 
 with T_lm = (l M + m) Tc the start of TX m's chirp in loop l (TDM-MIMO: the 12 TX fire in file
 order inside each loop), lambda = c / f0, y_m = az_m d, z_m = el_m d and d half a wavelength at
-F_design. For a direct echo (u_tx = u_rx = u, L = 2 r) this is exactly DESIGN 3's
+F_design. For a direct echo (u_tx = u_rx = u, L = 2 r) this is exactly docs/design.md §3's
 `a exp(j (2 pi S tau t + 2 pi f0 tau + (2 pi / lambda)(u_y y_mq + u_z z_mq)))`, r at the chirp's
 start, plus the within-chirp Doppler shift Ldot / lambda (the range-rate term of the beat
 frequency). The slow-time phase uses the exact path length at every one of the L * M chirp starts,
@@ -39,7 +39,7 @@ and RX array phases become `(2 pi / lambda)(s_az u_y y + s_el u_z z)` and the wh
 phase of a range peak (the Doppler phase 2 pi f0 L / c and the slot offset's centre-sample term
 above, i.e. 2 pi L / lambda_D) is multiplied by s_d, across loops and TX slots alike; the
 fast-time beat tone keeps its sign. The I/Q order is applied when the int16 pairs are written
-(`Receiver`). The default is DESIGN 3's convention.
+(`Receiver`). The default is docs/design.md §3's convention.
 
 The sum over paths is separable per loop: with B_k[l, m] = a_k exp(j(slow + TX phase)),
 A_k[q] = exp(j RX phase) and F_k[l, n] = exp(j 2 pi nu_kl n),
@@ -298,7 +298,7 @@ class ReceiverModel(NamedTuple):
     noise_std: float
 
     def error_factor(self) -> np.ndarray:
-        """(M, Q, N) complex: raw = calibrated * factor; DESIGN 3's correction is its inverse."""
+        """(M, Q, N) complex: raw = calibrated * factor (docs/design.md §3's correction inverts)."""
         n = self.coupling.shape[-1]
         ramp = np.exp(2j * np.pi * self.frequency_offset[:, :, None] * np.arange(n) / n)
         return self.gain[:, :, None] * ramp
@@ -310,7 +310,7 @@ class Receiver:
     raw[m, q, l, n] = (x[m, q, l, n] + coupling[m, q, n]) * G[m, q] exp(+j 2 pi dF[m, q] n / N)
                       + noise,  then rounded to the nearest integer and clipped to int16,
 
-    the exact inverse of DESIGN 3's correction
+    the exact inverse of docs/design.md §3's correction
     `x *= (P[0] / P[tx, rx]) exp(-j 2 pi (F[tx, rx] - F[0]) (slope / cal_slope)(cal_fs / fs) n / N)`
     followed by the coupling subtraction after the range FFT. `iq_order` "QI" stores each pair
     as (Q, I) instead of (I, Q) (`RadarConventions.iq_order`).

@@ -1,4 +1,4 @@
-"""Simulated Coloradar sequences, written in the real layout (DESIGN 3, 9).
+"""Simulated Coloradar sequences, written in the real layout (docs/design.md §3, §9).
 
 `simulate_sequence("longboard_run2")` writes `data/sim/longboard_run2/` through
 `egovel_jax.coloradar.write_sequence` (atomically: an interrupted run leaves nothing that reads as
@@ -8,7 +8,7 @@ noise and stamps from (place, run, seed).
 
 Sensors and clocks (relative time tau = t - t0; t0 a Unix time per sequence):
 - radar frames at 5 Hz from tau = 0, host stamps with 1 ms jitter; each frame is synthesized at
-  its stamp (the stamp is the start of the first chirp, DESIGN 3);
+  its stamp (the stamp is the start of the first chirp, docs/design.md §3);
 - IMU at 200 Hz over [-1 s, duration + 1 s], 20 us stamp jitter, sampled at its stamps;
 - ground-truth base poses at 10 Hz over [-0.5 s, duration + 0.5 s], sampled at the stamps, with
   SLAM-sized errors (5 mm and 0.1 degree white, 1 cm and 0.1 degree slow drift).
@@ -24,11 +24,13 @@ Sensors and clocks (relative time tau = t - t0; t0 a Unix time per sequence):
   before the SLAM errors were added);
 - `T_base_cascade`, `T_base_imu` (4, 4); `gravity`; the IMU noise parameters
   (`accel_noise_density`, ...);
-- per frame: `num_paths`, `num_moving_paths`, `num_ghost_paths`, `moving_energy_fraction`,
-  `ghost_energy_fraction`;
+- per frame (`FRAME_STATS`): `num_paths` (also as `total_paths`), `num_moving_paths` (also as
+  `moving_paths`: paths on moving objects, their multipath ghosts included), `num_ghost_paths`,
+  `num_floor_paths` (the clutter floor, `paths`), and the shares of the received power on them,
+  `moving_energy_fraction`, `ghost_energy_fraction`, `floor_energy_fraction`;
 - per frame: `clipped_fraction`, the fraction of int16 values saturated by the ADC;
 - `metadata`: a JSON string (place, run, seed, duration, flags, simulator and calib versions);
-  its `config` holds every `SimConfig` field, among them what DESIGN 12 varies between sets
+  its `config` holds every `SimConfig` field, among them what docs/design.md §12 varies between sets
   (`imu_grade`, `adc_scale`, `imu_mounting`, `scene_density`).
 """
 
@@ -199,6 +201,7 @@ class SequenceSimulator:
             d,
             moving=config.moving_objects,
             density=config.scene_density,
+            platform=(self._t_design, self._s_design),
         )
         graded = ImuNoise.grade(
             config.imu_grade, **(LONGBOARD_VIBRATION if self.place == "longboard" else {})
@@ -240,6 +243,7 @@ class SequenceSimulator:
             slots,
             arc,
             multipath=self.config.multipath,
+            clutter_floor=self.config.clutter_floor,
         )
 
     def adc_frame(self, i: int, paths: FramePaths | None = None) -> np.ndarray:
@@ -283,7 +287,7 @@ class SequenceSimulator:
             fp = self.frame_paths(i)
             frame = self.adc_frame(i, fp)
             if stats is not None:
-                stats.append(_frame_stats(fp))
+                stats.append(frame_stats(fp))
                 stats[-1]["clipped_fraction"] = clipped_fraction(frame)
             yield frame
 
@@ -349,15 +353,11 @@ class SequenceSimulator:
         for k, v in self.imu_noise._asdict().items():
             out[k] = np.asarray(v, np.float64)
         if frame_stats is not None:
-            for key in (
-                "num_paths",
-                "num_moving_paths",
-                "num_ghost_paths",
-                "moving_energy_fraction",
-                "ghost_energy_fraction",
-                "clipped_fraction",
-            ):
+            for key in FRAME_STATS:
                 out[key] = np.array([s.get(key, np.nan) for s in frame_stats])
+            # The names the per-frame truth is asked for by (the same counts as num_*).
+            out["moving_paths"] = out["num_moving_paths"]
+            out["total_paths"] = out["num_paths"]
         out["metadata"] = np.array(json.dumps(self.metadata()))
         return out
 
@@ -382,15 +382,33 @@ def clipped_fraction(frame: np.ndarray) -> float:
     return hits / frame.size
 
 
-def _frame_stats(fp: FramePaths) -> dict:
+#: Per-frame statistics in `sim_truth.npz` (module docstring), in this order.
+FRAME_STATS = (
+    "num_paths",
+    "num_moving_paths",
+    "num_ghost_paths",
+    "num_floor_paths",
+    "moving_energy_fraction",
+    "ghost_energy_fraction",
+    "floor_energy_fraction",
+    "clipped_fraction",
+)
+
+
+def frame_stats(fp: FramePaths) -> dict:
+    """The per-frame path statistics of `sim_truth.npz` for one frame's paths (all but
+    `clipped_fraction`, which needs the ADC frame): counts, and shares of the received power
+    sum |a_k|^2 on moving objects, multipath ghosts and the clutter floor."""
     e = np.abs(fp.amplitude) ** 2
     tot = max(float(e.sum()), 1e-30)
     return {
         "num_paths": fp.num_paths,
         "num_moving_paths": int(fp.moving.sum()),
         "num_ghost_paths": int(fp.ghost.sum()),
+        "num_floor_paths": int(fp.floor.sum()),
         "moving_energy_fraction": float(e[fp.moving].sum()) / tot,
         "ghost_energy_fraction": float(e[fp.ghost].sum()) / tot,
+        "floor_energy_fraction": float(e[fp.floor].sum()) / tot,
     }
 
 

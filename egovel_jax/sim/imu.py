@@ -1,4 +1,4 @@
-"""IMU measurements from the trajectory's closed form (DESIGN 9: a 3DM-GX5-25-like IMU).
+"""IMU measurements from the trajectory's closed form (docs/design.md §9: a 3DM-GX5-25-like IMU).
 
 True measurements at the IMU origin, in the IMU frame (T_base_imu = (R_bi, p_bi)):
 
@@ -6,8 +6,8 @@ True measurements at the IMU origin, in the IMU frame (T_base_imu = (R_bi, p_bi)
     a_wi    = a_wb + R_wb (alpha_b x p_bi + omega_b x (omega_b x p_bi)),
     f_i     = R_wi^T (a_wi + g_W),   g_W = (0, 0, 9.81)  (an IMU at rest reads +9.81 up),
 
-so that the filter's mechanisation `v <- v + (R_WI f - g_W) dt` (DESIGN 7) integrates f back to
-the trajectory. All terms come from the spline and its derivatives (no finite differences).
+so that the filter's mechanisation `v <- v + (R_WI f - g_W) dt` (docs/design.md §7) integrates f
+back to the trajectory. All terms come from the spline and its derivatives (no finite differences).
 
 Errors added (each switchable through `ImuNoise`; two grades: the default 3DM-GX5-25 class
 "tactical", and `ImuNoise.consumer()`, a consumer MEMS with 10x the noise and larger biases):
@@ -31,7 +31,7 @@ from .trajectory import GRAVITY, SensorKinematics, Trajectory
 
 
 class ImuNoise(NamedTuple):
-    """IMU error model. Defaults follow DESIGN 9 (3DM-GX5-25 class).
+    """IMU error model. Defaults follow docs/design.md §9 (3DM-GX5-25 class).
 
     Attributes:
         accel_noise_density: m/s^2/sqrt(Hz). gyro_noise_density: rad/s/sqrt(Hz).

@@ -1,10 +1,28 @@
-"""Moving objects: pedestrians, cyclists and cars, drawn per run (DESIGN 9).
+"""Moving objects: pedestrians, cyclists and cars, drawn per run (docs/design.md §9).
 
 Unlike the static scene (the same world on every run of a place), moving objects are drawn per
 run from the run's generator. They follow the route (or cross it) with their own speed and limb /
 wheel motion, and violate the static-world assumption the velocity estimator relies on. Each
 object is a small set of points in its own frame with a periodic motion per point; see
 `MovingObjects` and `moving_positions`.
+
+Two populations:
+- ambient (`spawn_moving`): a density per 100 m of route, anywhere along the arc the run visits;
+  on a short run most are behind the platform or out of range, as people far off are;
+- encounters (`spawn_encounters`): placed relative to the platform, so that every place has
+  people (and, on the road, cyclists and cars) *ahead of and across* the radar's view. Encounter
+  k is in front of the platform at t_k = (k + U(0.15, 0.85)) gap, a jittered grid (a renewal
+  process, not Poisson: a short run is not left without any by chance), with D ~ U(d_lo, d_hi)
+  metres between them along the route at t_k:
+  - oncoming: walks or drives towards the platform along the route, s(t) = s_p(t_k) + dir D
+    - dir v (t - t_k), passing it at a lateral offset;
+  - leading: goes the same way, s(t) = s_p(t_k) + dir D + dir v (t - t_k), at v = U(0.4, 0.7)
+    (overtaken) or U(1.4, 2) (pulling away, a jogger) times the platform's speed v_p;
+  - crossing: crosses the route at arc s_p(t_k) + dir D, on the route at t_k, perpendicular to
+    it at speed v.
+  With an object in view for D / (v_p + v) (oncoming) to tens of seconds (leading), the gap per
+  place (`Encounters`) sets the fraction of frames with a mover in view (about 30-60 % on the
+  walks).
 """
 
 from __future__ import annotations
@@ -246,6 +264,140 @@ def spawn_moving(
         out[k] = np.array(v) if k in per_obj else np.concatenate(v)
     out["kind"] = out["kind"].astype(np.int8)
     return MovingObjects(**out)
+
+
+class Encounters(NamedTuple):
+    """How often and how a place's moving objects meet the platform (`spawn_encounters`).
+
+    Attributes:
+        gap: s, mean spacing of the encounter times.
+        kinds: model name ("person", "bicycle", "car") -> weight.
+        types: "oncoming", "leading", "crossing" -> weight.
+        ahead: (d_lo, d_hi) m, distance ahead of the platform at the encounter time.
+    """
+
+    gap: float
+    kinds: dict
+    types: dict
+    ahead: tuple[float, float] = (5.0, 13.0)
+
+
+#: Object models that can lead the platform (walk or ride ahead of it); cars only meet or cross.
+_CAN_LEAD = ("person", "bicycle")
+
+
+def spawn_encounters(
+    rng,
+    route: Route,
+    t_platform: np.ndarray,
+    s_platform: np.ndarray,
+    encounters: Encounters,
+    speeds: dict[str, tuple[float, float]],
+    lateral: dict[str, tuple[float, float, bool]],
+    duration: float,
+) -> MovingObjects:
+    """Moving objects met ahead of and across the platform (module docstring).
+
+    Args:
+        t_platform, s_platform: the platform's arc length on the route over time (its design
+            motion, increasing times), which fixes where "ahead" is at each encounter.
+        encounters: the place's rates and mix.
+        speeds, lateral: per model, as `spawn_moving`.
+        duration: the run's length (s): encounters are spread over [-gap, duration + gap].
+    """
+    gap = float(encounters.gap)
+    kinds = list(encounters.kinds)
+    kw = np.array([encounters.kinds[k] for k in kinds], float)
+    types = list(encounters.types)
+    tw = np.array([encounters.types[k] for k in types], float)
+    objs = []
+    for k in range(-1, int(np.ceil(duration / gap)) + 1):
+        t_k = (k + rng.uniform(0.15, 0.85)) * gap
+        model = kinds[rng.choice(len(kinds), p=kw / kw.sum())]
+        kind = types[rng.choice(len(types), p=tw / tw.sum())]
+        if kind == "leading" and model not in _CAN_LEAD:
+            kind = "oncoming"
+        v = float(rng.uniform(*speeds[model]))
+        slower = rng.random() < 0.6
+        factor = float(rng.uniform(0.4, 0.7) if slower else rng.uniform(1.4, 2.0))
+        D = float(rng.uniform(*encounters.ahead))
+        lo, hi, mirrored = lateral[model]
+        d = float(rng.uniform(lo, hi))
+        if mirrored and rng.random() < 0.5:
+            d = -d
+        # The platform's arc and speed at t_k, continued at its end speed outside its span.
+        tc = float(np.clip(t_k, t_platform[0] + 0.5, t_platform[-1] - 0.5))
+        ds = float(np.interp(tc + 0.5, t_platform, s_platform)) - float(
+            np.interp(tc - 0.5, t_platform, s_platform)
+        )
+        s_k = float(np.interp(tc, t_platform, s_platform)) + ds * (t_k - tc)
+        direction = 1.0 if ds >= 0 else -1.0
+        if kind == "leading":
+            # Clearly slower (overtaken) or faster (pulling away) than the platform, so that a
+            # leader stays in view for tens of seconds, not the whole run.
+            v = max(factor * abs(ds), 0.3)
+        s_c = s_k + direction * D
+        if not route.closed and not 0.0 <= s_c <= route.length:
+            continue
+        objs.append((model, kind, v, direction, s_c, t_k, d))
+    if not objs:
+        return empty_moving()
+    rows = []
+    for model, kind, v, direction, s_c, t_k, d in objs:
+        if kind == "crossing":
+            rp = route_point(route, np.array([s_c % route.length if route.closed else s_c]))
+            side = 1.0 if rng.random() < 0.5 else -1.0  # from the left or from the right
+            vel = np.r_[-side * v * rp.normal[0], 0.0]
+            start = np.r_[rp.xy[0], 0.0] - vel * t_k  # on the route at t_k
+            rows.append((model, v, False, 0.0, 0.0, 0.0, start, vel))
+        else:
+            speed = direction * v * (1.0 if kind == "leading" else -1.0)
+            rows.append((model, v, True, s_c - speed * t_k, speed, d, np.zeros(3), np.zeros(3)))
+    return _assemble(rng, route, rows)
+
+
+def _assemble(rng, route: Route, rows) -> MovingObjects:
+    """MovingObjects from (model, |v|, follow, s0, signed speed, lateral, start, velocity) rows,
+    each object's points drawn from `rng` in row order."""
+    fields = {k: [] for k in MovingObjects._fields}
+    for i, (model, v, follow, s0, speed, d, start, vel) in enumerate(rows):
+        off, rcs, ss, sc, fr, ph, kind, nrm = _OBJECT_MODELS[model](rng, v)
+        if follow and route.closed:
+            s0 = s0 % route.length
+        fields["follow"].append(follow)
+        fields["s0"].append(s0)
+        fields["speed"].append(speed)
+        fields["lateral"].append(d)
+        fields["start"].append(start)
+        fields["velocity"].append(vel)
+        fields["kind"].append(KIND[kind])
+        fields["obj"].append(np.full(off.shape[0], i))
+        fields["offset"].append(off)
+        fields["normal"].append(np.zeros_like(off) if nrm is None else nrm)
+        fields["rcs"].append(rcs)
+        fields["phase"].append(rng.uniform(0, 2 * np.pi, off.shape[0]))
+        fields["swing_sin"].append(ss)
+        fields["swing_cos"].append(sc)
+        fields["swing_freq"].append(fr)
+        fields["swing_phase"].append(ph)
+        fields["point_kind"].append(np.full(off.shape[0], KIND[kind], np.int8))
+    per_obj = ("follow", "s0", "speed", "lateral", "start", "velocity", "kind")
+    out = {}
+    for k, v in fields.items():
+        out[k] = np.array(v) if k in per_obj else np.concatenate(v)
+    out["kind"] = out["kind"].astype(np.int8)
+    out["follow"] = out["follow"].astype(bool)
+    return MovingObjects(**out)
+
+
+def concat_moving(a: MovingObjects, b: MovingObjects) -> MovingObjects:
+    """The objects of a, then those of b (b's point-to-object indices shifted)."""
+    if a.s0.size == 0:
+        return b
+    if b.s0.size == 0:
+        return a
+    parts = b._replace(obj=b.obj + a.s0.size)
+    return MovingObjects(*(np.concatenate([x, y]) for x, y in zip(a, parts, strict=True)))
 
 
 def moving_positions(

@@ -15,12 +15,24 @@ cube SNR of `snr_ref_db` (coherent gain of all L M Q N samples, rectangular wind
 thermal noise of `noise_std` per I/Q component). A bistatic path (multipath) has
 `A0 sqrt(sigma) rho^bounces / (r_tx r_rx) g(u_tx) g(u_rx) H_IF`.
 
-Multipath (edgar_army): the tunnel walls (at +-half-width from the centreline, locally planar at
-the radar's arc position) and the floor are mirrors of reflectivity rho. For the strongest direct
-scatterers three ghost paths each are added per mirror: radar -> target -> mirror -> radar and
-its reverse (length r + r', leaving along one direction and returning along the other: a ghost
-whose angle and Doppler disagree with a static world) and radar -> mirror -> target -> mirror ->
-radar (the target's mirror image, behind the wall).
+Multipath (`scene.PLACE_MODELS`' `Mirrors`): the mine's and the hallways' walls (at +-half-width
+from the centreline, locally planar at the radar's arc position) and the floor or ground
+(the plane z = 0; outdoors and on the road too) are mirrors of amplitude reflectivity rho. For
+the strongest direct scatterers three ghost paths each are added per mirror, with the image
+p' = p - 2 ((p - c) . n) n of the scatterer p in the plane (point c, normal n): radar ->
+target -> mirror -> radar and its reverse (length r + r', r' = |p' - radar|, leaving along one
+direction and returning along the other: a ghost whose angle and Doppler disagree with a static
+world) and radar -> mirror -> target -> mirror -> radar (length 2 r': the target's image, behind
+the wall or below the ground, `-rho` per bounce).
+
+Clutter floor: the direct echoes the path budget leaves out (the weakest, below `min_snr_db` or
+beyond `max_paths - floor_paths`) are many weak scatterers whose powers add. Rather than drop
+them, `floor_paths` of them stand in for all: drawn with probability proportional to their power
+|a_k|^2 (systematic sampling), each carrying E / F of the left-out power E (a path drawn c times
+carries c E / F), so the floor's power per range, angle and Doppler is that of the left-out
+paths in expectation (and its total exactly). Its share of a frame's power is small in the
+default scenes (about 1 %, `floor_energy_fraction` per frame in `sim_truth.npz`); it keeps a
+denser scene (`SimConfig.scene_density`) from losing power to the path budget.
 """
 
 from __future__ import annotations
@@ -45,6 +57,8 @@ class RadarModel(NamedTuple):
         min_snr_db: paths weaker than this single-path cube SNR are dropped.
         max_paths: keep at most this many paths per frame (the strongest).
         ghost_sources: number of strongest direct scatterers that get multipath ghosts.
+        floor_paths: of `max_paths`, the paths that stand in for the left-out weak echoes
+            (the clutter floor, module docstring); used when the floor is on.
     """
 
     snr_ref_db: float = 38.0
@@ -56,6 +70,7 @@ class RadarModel(NamedTuple):
     min_snr_db: float = -10.0
     max_paths: int = 896
     ghost_sources: int = 64
+    floor_paths: int = 64
 
 
 class FramePaths(NamedTuple):
@@ -70,6 +85,7 @@ class FramePaths(NamedTuple):
         ghost: (K,) bool, a multipath path.
         position: (K, 3) world position of the scatterer (for a ghost: the target).
         snr_db: (K,) single-path cube SNR.
+        floor: (K,) bool, a clutter-floor path (standing in for left-out weak echoes).
     """
 
     path_length: np.ndarray
@@ -81,6 +97,7 @@ class FramePaths(NamedTuple):
     ghost: np.ndarray
     position: np.ndarray
     snr_db: np.ndarray
+    floor: np.ndarray
 
     @property
     def num_paths(self) -> int:
@@ -173,6 +190,7 @@ def frame_paths(
     slot_times: np.ndarray,
     radar_arc: float,
     multipath: bool = True,
+    clutter_floor: bool = True,
 ) -> FramePaths:
     """All paths of one frame, the strongest `model.max_paths` of them.
 
@@ -185,6 +203,8 @@ def frame_paths(
         slot_times: (L * M,) the chirp start times (s, the scene's time base).
         radar_arc: route arc length at the radar (for the local mirror planes).
         multipath: add multipath ghosts where the place has mirrors.
+        clutter_floor: let `model.floor_paths` paths stand in for the left-out direct echoes
+            (module docstring).
     """
     mid = slot_times.size // 2
     p_mid = radar_positions[mid]
@@ -252,9 +272,13 @@ def frame_paths(
     # Only the strongest max_paths direct echoes can survive the final cut (ghosts are weaker
     # than their sources), so exact ranges are computed for those alone.
     snr = single_path_snr_db(geom, model, amp)
+    n_floor = min(model.floor_paths, model.max_paths) if clutter_floor else 0
+    budget = model.max_paths - n_floor
     keep = np.flatnonzero(snr >= model.min_snr_db)
-    if keep.size > model.max_paths:
-        keep = np.sort(keep[np.argsort(-amp[keep])[: model.max_paths]])
+    if keep.size > budget:
+        keep = np.sort(keep[np.argsort(-amp[keep])[:budget]])
+    floor_idx, floor_amp = _floor_sample(amp, keep, P.track < 0, n_floor)
+    F = _take(P, floor_idx)
     P, amp, g = _take(P, keep), amp[keep], g[keep]
     ranges = _ranges(P, tracks, radar_positions, p_mid, delta)
     parts = [
@@ -271,6 +295,23 @@ def frame_paths(
             model=model,
         )
     ]
+    if floor_idx.size:
+        parts.append(
+            _paths(
+                lengths=2.0 * _static_ranges(F.position, p_mid, delta),
+                amp=floor_amp * np.exp(1j * F.phase),
+                u_tx=F.u_radar,
+                u_rx=F.u_radar,
+                kind=F.kind,
+                moving=F.moving,
+                ghost=np.zeros(floor_idx.size, bool),
+                position=F.position,
+                geom=geom,
+                model=model,
+                floor=True,
+                min_snr_db=-np.inf,  # each stands in for many weaker ones: never dropped
+            )
+        )
     if multipath and scene.multipath is not None and amp.size:
         parts.append(
             _ghosts(
@@ -292,16 +333,63 @@ def frame_paths(
         )
     fp = FramePaths(*(np.concatenate(f) for f in zip(*parts, strict=True)))
     if fp.num_paths > model.max_paths:
-        top = np.argsort(-np.abs(fp.amplitude))[: model.max_paths]
-        fp = FramePaths(*(f[np.sort(top)] for f in fp))
+        # The ghosts compete with the direct echoes for the budget; the floor keeps its share.
+        rest = np.flatnonzero(~fp.floor)
+        room = model.max_paths - int(fp.floor.sum())
+        top = rest[np.argsort(-np.abs(fp.amplitude[rest]))[:room]]
+        fp = FramePaths(*(f[np.sort(np.r_[top, np.flatnonzero(fp.floor)])] for f in fp))
     return fp
 
 
-def _paths(*, lengths, amp, u_tx, u_rx, kind, moving, ghost, position, geom, model):
-    """Assemble FramePaths, dropping paths below min_snr_db or beyond the range FFT."""
+def _floor_sample(
+    amp: np.ndarray, keep: np.ndarray, eligible: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The clutter floor (module docstring): which left-out echoes stand in for all, and their
+    amplitudes.
+
+    Systematic sampling of the eligible, left-out candidates with probability proportional to
+    |a|^2: n equally spaced points (offset 1/2, so the draw is deterministic) on the cumulative
+    power; a candidate hit c times gets the amplitude sqrt(c E / n) of c shares of the total
+    left-out power E.
+
+    Returns:
+        (indices into the candidates, amplitudes |a'|), both (<= n,).
+    """
+    left = np.ones(amp.size, bool)
+    left[keep] = False
+    left &= eligible & (amp > 0)
+    idx = np.flatnonzero(left)
+    if n <= 0 or idx.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    e = amp[idx] ** 2
+    total = float(e.sum())
+    cum = np.cumsum(e) / total
+    hits = np.minimum(np.searchsorted(cum, (np.arange(n) + 0.5) / n), idx.size - 1)
+    chosen, count = np.unique(hits, return_counts=True)
+    return idx[chosen], np.sqrt(count * total / n)
+
+
+def _paths(
+    *,
+    lengths,
+    amp,
+    u_tx,
+    u_rx,
+    kind,
+    moving,
+    ghost,
+    position,
+    geom,
+    model,
+    floor: bool = False,
+    min_snr_db: float | None = None,
+):
+    """Assemble FramePaths, dropping paths below min_snr_db (default `model.min_snr_db`) or
+    beyond the range FFT."""
     snr = single_path_snr_db(geom, model, amp)
     mid = lengths.shape[1] // 2
-    keep = (snr >= model.min_snr_db) & (lengths[:, mid] < 2.0 * geom.max_range * 0.995)
+    floor_db = model.min_snr_db if min_snr_db is None else min_snr_db
+    keep = (snr >= floor_db) & (lengths[:, mid] < 2.0 * geom.max_range * 0.995)
     return FramePaths(
         lengths[keep],
         amp[keep].astype(np.complex128),
@@ -312,6 +400,7 @@ def _paths(*, lengths, amp, u_tx, u_rx, kind, moving, ghost, position, geom, mod
         ghost[keep],
         position[keep],
         snr[keep],
+        np.full(int(keep.sum()), floor),
     )
 
 
@@ -328,20 +417,24 @@ def _empty(geom: RadarGeometry) -> FramePaths:
         np.zeros(0, bool),
         z3,
         np.zeros(0),
+        np.zeros(0, bool),
     )
 
 
-def mirror_planes(scene: Scene, radar_arc: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(point on plane, unit normal) of the local tunnel walls and the floor."""
-    half_width, _ = scene.multipath
-    rp = route_point(scene.route, np.array([radar_arc]))
-    c = np.r_[rp.xy[0], 0.0]
-    n = np.r_[rp.normal[0], 0.0]
-    return [
-        (c + half_width * n, n),
-        (c - half_width * n, n),
-        (np.zeros(3), np.array([0.0, 0.0, 1.0])),
-    ]
+def mirror_planes(scene: Scene, radar_arc: float) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """(point on plane, unit normal, reflectivity) of the place's mirrors at the radar: the
+    local walls (if any) and the floor or ground (z = 0, if its reflectivity is > 0)."""
+    mirrors = scene.multipath
+    planes = []
+    if mirrors.half_width is not None and mirrors.wall_rho > 0:
+        rp = route_point(scene.route, np.array([radar_arc]))
+        c = np.r_[rp.xy[0], 0.0]
+        n = np.r_[rp.normal[0], 0.0]
+        w = mirrors.half_width
+        planes += [(c + w * n, n, mirrors.wall_rho), (c - w * n, n, mirrors.wall_rho)]
+    if mirrors.floor_rho > 0:
+        planes.append((np.zeros(3), np.array([0.0, 0.0, 1.0]), mirrors.floor_rho))
+    return planes
 
 
 def _ghosts(
@@ -360,11 +453,10 @@ def _ghosts(
     radar_arc,
     a0,
 ) -> FramePaths:
-    _, rho = scene.multipath
     order = np.argsort(-amp)[: model.ghost_sources]
     order = order[amp[order] > 0]
     out = []
-    for c0, n in mirror_planes(scene, radar_arc):
+    for c0, n, rho in mirror_planes(scene, radar_arc):
         # A point on (or behind) this mirror has no image in front of it.
         dist = (P.position[order] - c0) @ n
         side = (p_mid - c0) @ n

@@ -1,10 +1,10 @@
-"""Places: how each Coloradar place's static scene is built, chunk by chunk (DESIGN 9).
+"""Places: how each Coloradar place's static scene is built, chunk by chunk (docs/design.md §9).
 
 A place is a route (`route_fn`) and a chunk builder (`chunk_fn`) that fills a stretch of it with
 scatterers from the primitives (`scene_primitives`); the table of places, with their moving
 objects and multipath, is `scene.PLACE_MODELS`.
 
-Places (DESIGN 9 and the Coloradar sequences):
+Places (docs/design.md §9 and the Coloradar sequences):
 - outdoors: campus walkway; grass and paving, building facades, trees, lamp posts, benches, bike
   racks; pedestrians and cyclists.
 - longboard: campus road ridden at 3-6 m/s; asphalt, kerbs, lamp posts and signs, trees, buildings,
@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .movers import Encounters
 from .route import Route, make_route, random_turns, route_to_world
 from .scene_primitives import (
     Scatterers,
@@ -41,12 +42,29 @@ from .scene_primitives import (
 )
 
 
+class Mirrors(NamedTuple):
+    """A place's specular surfaces for multipath (`paths.mirror_planes`).
+
+    Attributes:
+        half_width: m, walls at +-half_width from the centreline (locally planar at the radar),
+            or None for no walls (open air).
+        wall_rho: amplitude reflectivity of the walls.
+        floor_rho: amplitude reflectivity of the floor / ground (the plane z = 0); 0 for none.
+    """
+
+    half_width: float | None
+    wall_rho: float
+    floor_rho: float
+
+
 class PlaceModel(NamedTuple):
     """How a place is built.
 
     `route_fn(rng) -> Route`; `chunk_fn(route, rng, s0, s1, block_rng) -> Scatterers` builds the
     static points of one chunk; `block_rng(s, block_length, side)` gives a generator shared by
     all chunks of a longer block (so a building facade spans several chunks consistently).
+    `moving_kinds` are the ambient movers per 100 m (`movers.spawn_moving`), `encounters` those
+    met ahead of and across the platform (`movers.spawn_encounters`).
     """
 
     name: str
@@ -57,7 +75,8 @@ class PlaceModel(NamedTuple):
     moving_speeds: dict
     moving_lateral: dict
     crossing_fraction: float
-    multipath: tuple | None  # (half_width, reflectivity) for mirror walls + floor, or None
+    multipath: Mirrors | None
+    encounters: Encounters | None = None
 
 
 def open_route(rng, length, straight, angle, radius, right_angles=False) -> Route:
@@ -226,8 +245,34 @@ def mine_chunk(route, rng, s0, s1, block_rng) -> Scatterers:
     return concat_scatterers(parts)
 
 
+#: Hard stretches: one in OPEN_EVERY OPEN_BLOCK-long blocks of the outdoor places is open
+#: ground (a field, a square, a car park; the road between open verges): no facades, trees,
+#: posts or parked cars, only the paving, asphalt, kerbs and grass, so that a frame there sees
+#: ground clutter (all at low elevation, weak at grazing incidence) and little else. Periodic,
+#: with a phase per world: a run longer than (OPEN_EVERY - 1) OPEN_BLOCK metres always crosses
+#: one (outdoors: 80 m, a 60 s walk; longboard: 240 m, about 55 s of riding).
+OPEN_EVERY = {"outdoors": 3, "longboard": 4}
+OPEN_BLOCK = {"outdoors": 40.0, "longboard": 80.0}
+
+
+def is_open_stretch(place: str, s: float, block_rng) -> bool:
+    """Whether arc length s of an outdoor place lies in an open (few returns) block.
+
+    Block k = floor(s / OPEN_BLOCK) is open when (k + phase) % OPEN_EVERY == 0, the phase drawn
+    once per world (`block_rng(0, 1, 0)`): every chunk of a block and every run of the place
+    agree.
+    """
+    if place not in OPEN_EVERY:
+        return False
+    every = OPEN_EVERY[place]
+    phase = int(block_rng(0.0, 1.0, 0.0).integers(every))
+    return (int(np.floor(s / OPEN_BLOCK[place])) + phase) % every == 0
+
+
 def outdoors_chunk(route, rng, s0, s1, block_rng) -> Scatterers:
-    """outdoors: paving and grass, facades, trees, lamp posts, benches and racks."""
+    """outdoors: paving and grass, facades, trees, lamp posts, benches and racks; in open
+    stretches (`is_open_stretch`) the paving and grass alone."""
+    open_field = is_open_stretch("outdoors", s0, block_rng)
     parts = [
         surface(route, rng, s0, s1, -1.5, 1.5, 0.0, 0.4, 0.002, 5.0, up=True),  # paving
         surface(
@@ -261,7 +306,7 @@ def outdoors_chunk(route, rng, s0, s1, block_rng) -> Scatterers:
             kind="vegetation",
         ),
     ]
-    for side in (1.0, -1.0):
+    for side in () if open_field else (1.0, -1.0):
         # Building facades along roughly half the walk, 6-14 m off the path.
         brng = block_rng(s0, 40.0, side)
         if brng.random() < 0.55:
@@ -304,8 +349,10 @@ def outdoors_chunk(route, rng, s0, s1, block_rng) -> Scatterers:
 
 
 def longboard_chunk(route, rng, s0, s1, block_rng) -> Scatterers:
-    """longboard: asphalt, kerbs and pavements, buildings, posts and signs, trees, parked cars."""
+    """longboard: asphalt, kerbs and pavements, buildings, posts and signs, trees, parked cars;
+    in open stretches (`is_open_stretch`) the road, kerbs, pavements and grass alone."""
     w = ROAD_HALF_WIDTH
+    open_road = is_open_stretch("longboard", s0, block_rng)
     parts = [surface(route, rng, s0, s1, -w, w, 0.0, 0.42, 0.004, 5.0, up=True)]  # asphalt
     for side in (1.0, -1.0):
         # Kerb faces (15 cm high, facing the road) and the pavement behind.
@@ -330,6 +377,8 @@ def longboard_chunk(route, rng, s0, s1, block_rng) -> Scatterers:
                 kind="vegetation",
             )
         )
+        if open_road:
+            continue
         brng = block_rng(s0, 60.0, side)
         if brng.random() < 0.5:
             parts.append(

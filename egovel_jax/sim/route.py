@@ -1,4 +1,4 @@
-"""The layout of a simulated place: a smooth planar centreline (DESIGN 9).
+"""The layout of a simulated place: a smooth planar centreline (docs/design.md §9).
 
 Every simulated place is built around a *route*: a corridor or tunnel centreline, a road, a
 campus path, or a closed loop through a room. Scenes put their walls, kerbs, trees and furniture

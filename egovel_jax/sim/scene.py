@@ -1,4 +1,4 @@
-"""Scenes per place: static clutter, extended objects, moving objects, multipath (DESIGN 9).
+"""Scenes per place: static clutter, extended objects, moving objects, multipath.
 
 A scene is a cloud of point scatterers around a place's route (see `route`), with a radar
 cross-section, a fixed phase, a kind and, for surfaces, a normal and an aspect law per point.
@@ -13,7 +13,18 @@ re-exports the public names of the three.
 Static points are generated in 10 m chunks of arc length, each from its own seed
 (place, seed, chunk), so every run of a place sees the same world. Moving objects (pedestrians,
 cyclists, cars) are drawn per run; they follow the route (or cross it) with their own speed and
-limb / wheel motion, and violate the static-world assumption the velocity estimator relies on.
+limb / wheel motion, and violate the static-world assumption the velocity estimator relies on:
+ambient ones along the route and, given the platform's motion, encounters ahead of and across
+it (`movers.spawn_encounters`; `PlaceModel.encounters` per place).
+
+Multipath per place (`PlaceModel.multipath`, `places.Mirrors`): the mine's walls and floor
+(rock, rho 0.45), the hallways' walls and floor (painted walls and a polished floor, rho 0.3),
+and the ground outdoors (paving and grass, rho 0.3; the longboard's asphalt 0.4): at the
+grazing angles of a forward-looking radar 1.1 m above the ground the specular reflection of
+asphalt or paving is strong (a Fresnel coefficient of 0.6-0.9) but its roughness (a few mm at
+a 3.9 mm wavelength) scatters part of it away, exp(-2 (2 pi sigma_h sin(psi) / lambda)^2) of
+the power: 0.3-0.5 left for sigma_h = 5 mm at psi = 5 degrees. The rooms have none (the loop
+route's walls are not locally planar around the radar).
 """
 
 from __future__ import annotations
@@ -23,9 +34,19 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .movers import MovingObjects, empty_moving, moving_positions, spawn_moving
+from .movers import (
+    Encounters,
+    MovingObjects,
+    concat_moving,
+    empty_moving,
+    moving_positions,
+    spawn_encounters,
+    spawn_moving,
+)
 from .places import (
+    HALL_HALF_WIDTH,
     MINE_HALF_WIDTH,
+    Mirrors,
     PlaceModel,
     hallway_chunk,
     longboard_chunk,
@@ -53,8 +74,10 @@ from .scene_primitives import (
 __all__ = [
     "ASPECT",
     "CHUNK_LENGTH",
+    "Encounters",
     "KIND",
     "KINDS",
+    "Mirrors",
     "MovingObjects",
     "PLACE_CODES",
     "PLACE_MODELS",
@@ -77,6 +100,9 @@ __all__ = [
 
 CHUNK_LENGTH = 10.0  # m of arc length per static-scene chunk
 
+#: Encounter mixes: walks meet people (and on campus cyclists) ahead of and across the path.
+_WALK_MIX = {"oncoming": 0.5, "leading": 0.2, "crossing": 0.3}
+
 PLACE_MODELS: dict[str, PlaceModel] = {
     "outdoors": PlaceModel(
         "outdoors",
@@ -87,7 +113,8 @@ PLACE_MODELS: dict[str, PlaceModel] = {
         {"person": (0.8, 1.6), "bicycle": (3.0, 6.0)},
         {"person": (0.8, 2.5, True), "bicycle": (1.0, 1.4, True)},
         0.2,
-        None,
+        Mirrors(None, 0.0, 0.3),
+        Encounters(12.0, {"person": 0.75, "bicycle": 0.25}, _WALK_MIX),
     ),
     "longboard": PlaceModel(
         "longboard",
@@ -98,7 +125,13 @@ PLACE_MODELS: dict[str, PlaceModel] = {
         {"car": (5.0, 11.0), "person": (0.8, 1.6), "bicycle": (3.0, 6.5)},
         {"car": (1.3, 2.2, False), "person": (3.8, 5.0, True), "bicycle": (-2.7, -2.3, False)},
         0.1,
-        None,
+        Mirrors(None, 0.0, 0.4),
+        Encounters(
+            6.0,
+            {"car": 0.4, "bicycle": 0.3, "person": 0.3},
+            {"oncoming": 0.5, "leading": 0.25, "crossing": 0.25},
+            (8.0, 14.0),
+        ),
     ),
     "edgar_army": PlaceModel(
         "edgar_army",
@@ -109,7 +142,9 @@ PLACE_MODELS: dict[str, PlaceModel] = {
         {"person": (0.8, 1.4)},
         {"person": (0.7, 1.4, True)},
         0.0,
-        (MINE_HALF_WIDTH, 0.45),
+        Mirrors(MINE_HALF_WIDTH, 0.45, 0.45),
+        # Miners walking the drift, and crossing it at the side drifts.
+        Encounters(20.0, {"person": 1.0}, {"oncoming": 0.55, "leading": 0.2, "crossing": 0.25}),
     ),
     "ec_hallways": PlaceModel(
         "ec_hallways",
@@ -120,41 +155,35 @@ PLACE_MODELS: dict[str, PlaceModel] = {
         {"person": (0.8, 1.5)},
         {"person": (0.55, 0.9, True)},
         0.0,
-        None,
+        Mirrors(HALL_HALF_WIDTH, 0.3, 0.3),
+        Encounters(12.0, {"person": 1.0}, {"oncoming": 0.55, "leading": 0.2, "crossing": 0.25}),
     ),
-    "arpg_lab": PlaceModel(
-        "arpg_lab",
-        "walk",
-        lambda rng: loop_route(8.0, 5.0, 1.5),
-        room_chunk_fn((8.0, 5.0), 3.0, 2.5),
-        {"person": 6.0},
-        {"person": (0.6, 1.3)},
-        {"person": (0.7, 1.2, True)},
-        0.0,
-        None,
-    ),
-    "edgar_classroom": PlaceModel(
-        "edgar_classroom",
-        "walk",
-        lambda rng: loop_route(10.0, 7.0, 1.5),
-        room_chunk_fn((10.0, 7.0), 3.2, 2.5),
-        {"person": 4.0},
-        {"person": (0.6, 1.3)},
-        {"person": (0.7, 1.2, True)},
-        0.0,
-        None,
-    ),
-    "aspen": PlaceModel(
-        "aspen",
-        "walk",
-        lambda rng: loop_route(14.0, 9.0, 2.0),
-        room_chunk_fn((14.0, 9.0), 4.0, 2.0),
-        {"person": 4.0},
-        {"person": (0.6, 1.4)},
-        {"person": (0.7, 1.2, True)},
-        0.0,
-        None,
-    ),
+    **{
+        name: PlaceModel(
+            name,
+            "walk",
+            route_fn,
+            room_chunk_fn(size, height, furniture),
+            {"person": rate},
+            {"person": (0.6, 1.3 if name != "aspen" else 1.4)},
+            {"person": (0.7, 1.2, True)},
+            0.0,
+            None,
+            Encounters(9.0, {"person": 1.0}, _WALK_MIX, (3.0, 8.0)),
+        )
+        for name, route_fn, size, height, furniture, rate in (
+            ("arpg_lab", lambda rng: loop_route(8.0, 5.0, 1.5), (8.0, 5.0), 3.0, 2.5, 6.0),
+            (
+                "edgar_classroom",
+                lambda rng: loop_route(10.0, 7.0, 1.5),
+                (10.0, 7.0),
+                3.2,
+                2.5,
+                4.0,
+            ),
+            ("aspen", lambda rng: loop_route(14.0, 9.0, 2.0), (14.0, 9.0), 4.0, 2.0, 4.0),
+        )
+    },
 }
 
 PLACE_CODES = {name: i + 1 for i, name in enumerate(PLACE_MODELS)}
@@ -176,7 +205,7 @@ class Scene(NamedTuple):
     static: Scatterers
     tree: cKDTree
     moving: MovingObjects
-    multipath: tuple | None
+    multipath: Mirrors | None
 
 
 def place_route(place: str, seed: int) -> Route:
@@ -225,12 +254,16 @@ def build_scene(
     duration: float,
     moving: bool = True,
     density: float = 1.0,
+    platform: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Scene:
     """Static points of the chunks covering [s_lo, s_hi] (+20 m) and the run's moving objects.
 
     Args:
         density: scales the number of static scatterers (`scale_density`); 1 keeps the
             place's scene as built. Moving objects are not scaled.
+        platform: (times, arc lengths) of the platform's motion along the route: adds the
+            place's encounters (`movers.spawn_encounters`), drawn from `run_rng` after the
+            ambient movers. None: ambient movers only.
     """
     model = _model(place)
     code = PLACE_CODES[place]
@@ -267,4 +300,16 @@ def build_scene(
         )
     else:
         mov = empty_moving()
+    if moving and platform is not None and model.encounters is not None:
+        met = spawn_encounters(
+            run_rng,
+            route,
+            np.asarray(platform[0], np.float64),
+            np.asarray(platform[1], np.float64),
+            model.encounters,
+            model.moving_speeds,
+            model.moving_lateral,
+            duration,
+        )
+        mov = concat_moving(mov, met)
     return Scene(place, route, static, cKDTree(static.position), mov, model.multipath)

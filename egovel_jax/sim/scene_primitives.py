@@ -1,4 +1,4 @@
-"""Scene primitives: point scatterers, their kinds and aspect law, and the builders (DESIGN 9).
+"""Scene primitives: point scatterers, their kinds, aspect law and builders (docs/design.md §9).
 
 A scene is a cloud of point scatterers (see `scene`). Each point has a radar cross-section (RCS,
 m^2), a fixed random phase (its sub-resolution structure), a kind and, for surfaces, a normal:

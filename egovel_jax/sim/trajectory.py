@@ -1,4 +1,4 @@
-"""Smooth, analytically differentiable platform trajectories (DESIGN 9).
+"""Smooth, analytically differentiable platform trajectories (docs/design.md §9).
 
 A trajectory is the pose of the *base* frame (x forward, y left, z up) in the world frame (ENU,
 z up) over time. It is stored as one quintic B-spline of six channels,
@@ -31,7 +31,7 @@ from scipy.interpolate import BSpline, make_interp_spline
 
 from .route import Route, route_point
 
-GRAVITY = 9.81  # m/s^2, the magnitude the filter also uses (DESIGN 7: g_W = (0, 0, 9.81))
+GRAVITY = 9.81  # m/s^2, the magnitude the filter also uses (docs/design.md §7: g_W = (0, 0, 9.81))
 
 #: Rate of the design samples the trajectory spline interpolates (Hz).
 _DESIGN_RATE = 100.0
