@@ -84,9 +84,10 @@ def _one_sequence_loss(
     init: FilterInit,
     truth: Array,
     loss: str,
+    update: str = "ekf",
 ) -> tuple[Array, Array]:
     """(sum of the per-frame loss, number of frames it is over) for one sequence."""
-    out = run_filter(noise.apply(base), inputs, init)
+    out = run_filter(noise.apply(base), inputs, init, update=update)
     if loss == "velocity":
         ok = jnp.all(jnp.isfinite(truth), axis=-1) & inputs.radar_valid
         err = jnp.where(ok[:, None], out.radar_velocity - jnp.where(ok[:, None], truth, 0.0), 0.0)
@@ -103,10 +104,14 @@ def batch_loss(
     init: FilterInit,
     truth: Array,
     loss: str = "velocity",
+    update: str = "ekf",
 ) -> Array:
-    """Mean per-frame loss over a stack of sequences (leading axis), `jax.vmap` inside."""
-    total, count = jax.vmap(_one_sequence_loss, in_axes=(None, None, 0, 0, 0, None))(
-        noise, base, inputs, init, truth, loss
+    """Mean per-frame loss over a stack of sequences (leading axis), `jax.vmap` inside.
+
+    `update` is the filter's radar update (`run_filter(..., update=...)`), static.
+    """
+    total, count = jax.vmap(_one_sequence_loss, in_axes=(None, None, 0, 0, 0, None, None))(
+        noise, base, inputs, init, truth, loss, update
     )
     return jnp.sum(total) / jnp.maximum(jnp.sum(count), 1).astype(total.dtype)
 
@@ -132,6 +137,7 @@ def fit(
     learning_rate: float = 0.05,
     trainable: tuple[str, ...] | None = None,
     progress: bool = True,
+    update: str = "ekf",
 ) -> FitResult:
     """Minimise `batch_loss` over the noise model with Adam.
 
@@ -142,6 +148,7 @@ def fit(
         loss: "velocity" or "nll" (module docstring).
         steps, learning_rate: Adam on the log-parameters.
         trainable: NoiseModel field names to learn (default: all); the others stay fixed.
+        update: the filter's radar update, "ekf" (default), "iekf" or "ukf".
     """
     from tqdm.auto import tqdm
 
@@ -155,13 +162,13 @@ def fit(
     mask = NoiseModel(*(n in names for n in NoiseModel._fields))
     truth = jnp.asarray(truth, base.gyro_noise_density.dtype)
     value_and_grad = jax.jit(
-        jax.value_and_grad(batch_loss), static_argnames="loss", **_compiler_options()
+        jax.value_and_grad(batch_loss), static_argnames=("loss", "update"), **_compiler_options()
     )
     opt = optax.adam(learning_rate)  # a zero gradient gives Adam a zero step: frozen fields stay
     state = opt.init(noise)
     history = []
     for _ in tqdm(range(steps), desc=f"tuning ({loss})", disable=not progress):
-        value, grad = value_and_grad(noise, base, inputs, init, truth, loss=loss)
+        value, grad = value_and_grad(noise, base, inputs, init, truth, loss=loss, update=update)
         grad = NoiseModel(
             *(g if keep else jnp.zeros_like(g) for g, keep in zip(grad, mask, strict=True))
         )
