@@ -525,6 +525,11 @@ class FrameDataset:
                 self._cache.update(fresh)
         return np.stack([self._cache[r] if r in self._cache else fresh[r] for r in rows.tolist()])
 
+    def raw_cubes(self, rows: np.ndarray) -> np.ndarray:
+        """Unnormalised cubes (B, range, doppler, angle) complex64 for file rows `rows` (to
+        normalise with another run's statistics, e.g. a model trained on another dataset)."""
+        return self._raw_cubes(rows)
+
     def cubes(self, rows: np.ndarray) -> np.ndarray:
         """Normalised cubes (B, range, doppler, angle) complex64 for file rows `rows`."""
         scale = (1.0 / self.norm.cube_scale).astype(np.float32)

@@ -250,7 +250,10 @@ def calibrate_from_dataset(
         bar = tqdm(total=rows.size, desc="source noise", unit="frame", disable=not progress)
         for s in range(0, rows.size, batch):
             r = rows[s : s + batch]
-            m, c = predict(model, ds.cubes(r), batch_size=batch)
+            # Normalised with the run's statistics, as fusion does (the run may have been
+            # trained on another dataset than the one its noise is fitted on).
+            inv_scale = (1.0 / model.norm.cube_scale).astype(np.float32)[:, None, None]
+            m, c = predict(model, ds.raw_cubes(r) * inv_scale, batch_size=batch)
             net_m.append(m)
             net_c.append(c)
             if detector is not None:
