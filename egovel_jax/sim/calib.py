@@ -20,6 +20,12 @@ IMU is mounted upside down and turned 90 degrees (R_base_imu = Rz(90) Rx(180), p
 of a degree of misalignment), so every transform of the pipeline is exercised. Other mountings
 (`IMU_MOUNTINGS`) make a set whose IMU sits otherwise, with the same misalignment on top.
 
+What the files do not tell (per calibration seed, like the files): the rig's true cascade pose
+differs from the written one by `extrinsic_error` (0.5-1 degree, 1-2 cm; used when
+`SimConfig.extrinsic_error` is on), and each antenna element has its own pattern
+(`element_patterns`, zero on boresight where the phase calibration was measured; used when
+`SimConfig.element_patterns` is on).
+
 ADC level: `adc_scale` multiplies everything ahead of the ADC (signal, thermal noise, the
 coupling); the calib files then hold the coupling and the |P| measured at that level, as a real
 board's calibration would. The correction only uses ratios of P, so it is unchanged.
@@ -40,7 +46,7 @@ from scipy.spatial.transform import Rotation
 from ..coloradar import read_calib, write_calib
 from ..coloradar.types import Calib, HeatmapConfig, Transform
 from ..radar import CubeConfig, ti_cascade_calib, window
-from .fmcw import ReceiverModel
+from .fmcw import ElementPatterns, ReceiverModel
 from .paths import RadarModel
 
 log = logging.getLogger("egovel_jax.sim")
@@ -102,6 +108,34 @@ def sim_transforms(imu_mounting: str = "default") -> dict[str, Transform]:
         "base_to_single_chip": _transform([0.1, 0.09, -0.05], [-0.5, 1.0, 0.2]),
         "base_to_vicon": _transform([-0.02, 0.0, 0.18], [0.0, 0.0, 0.0]),
     }
+
+
+#: The rig as built differs from the calib files (`SimConfig.extrinsic_error`): the cascade is
+#: turned by U(0.5, 1.0) degrees about a random axis and moved by U(1, 2) cm in a random
+#: direction from its written base_to_cascade, as a hand-measured or CAD extrinsic would be.
+EXTRINSIC_ERROR_DEG = (0.5, 1.0)
+EXTRINSIC_ERROR_M = (0.01, 0.02)
+
+
+def extrinsic_error(calib_seed: int = CALIB_SEED) -> tuple[np.ndarray, np.ndarray]:
+    """(R_delta (3, 3), dp (3,)) of the rig: the simulated cascade pose in the base frame is
+    R_bc_true = R_bc R_delta, p_bc_true = p_bc + dp, with (R_bc, p_bc) the written one.
+
+    One per calibration (a rig, like its calib files), from `calib_seed`.
+    """
+    rng = np.random.default_rng([calib_seed, 23])
+    axis = rng.normal(size=3)
+    angle = np.deg2rad(rng.uniform(*EXTRINSIC_ERROR_DEG))
+    R = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
+    d = rng.normal(size=3)
+    return R, d / np.linalg.norm(d) * rng.uniform(*EXTRINSIC_ERROR_M)
+
+
+def element_patterns(calib_seed: int = CALIB_SEED) -> ElementPatterns:
+    """The board's per-element pattern residuals (`fmcw.ElementPatterns`), from `calib_seed`:
+    the phase calibration in the calib files was measured on boresight, where they vanish."""
+    wf = ti_cascade_calib().waveform
+    return ElementPatterns.draw(np.random.default_rng([calib_seed, 29]), wf.num_tx, wf.num_rx)
 
 
 def _heatmap(range_resolution: float) -> HeatmapConfig:

@@ -51,6 +51,19 @@ class SimConfig(NamedTuple):
         imu_mounting: the IMU's rotation in the base frame (`calib.IMU_MOUNTINGS`: "default",
             "upside_down", "rotated", "upright"), written to `calib/transforms/base_to_imu.txt`.
         scene_density: scales the number of static scatterers (`scene.scale_density`).
+        element_patterns: each antenna element's own pattern (`calib.element_patterns`): an
+            angle-dependent calibration residual, zero on boresight, 3-5 degrees rms per virtual
+            element at 45-60 degrees.
+        near_field: the exact spherical wavefront at every element instead of a plane wave
+            (`fmcw.element_gains`).
+        extrinsic_error: the simulated cascade pose differs from the written base_to_cascade by
+            0.5-1 degree and 1-2 cm (`calib.extrinsic_error`; the truth holds both).
+        stamp_offset: the radar's written stamps are late by U(5, 30) ms per sequence (host
+            latency): frames are taken at the written stamp minus it (the truth holds both).
+        imu_scale_misalignment: per-sequence IMU scale-factor and axis-misalignment errors of
+            the grade's datasheet size (`imu.SCALE_MISALIGNMENT`), with the IMU noise.
+        imu_impulses: with the IMU noise, heel strikes on the walks and paving joints under
+            the longboard (`imu.HEEL_STRIKES`, `imu.PAVING_JOINTS`).
 
     A set's calib folder holds one mounting and one ADC level: sequences with other values
     go under another root (`ensure_calib` refuses to mix them).
@@ -75,6 +88,12 @@ class SimConfig(NamedTuple):
     adc_scale: float = 1.0
     imu_mounting: str = "default"
     scene_density: float = 1.0
+    element_patterns: bool = True
+    near_field: bool = True
+    extrinsic_error: bool = False
+    stamp_offset: bool = False
+    imu_scale_misalignment: bool = True
+    imu_impulses: bool = True
 
     @classmethod
     def foreign(cls, **overrides) -> SimConfig:
@@ -84,7 +103,9 @@ class SimConfig(NamedTuple):
         is ~700 counts, so clipping starts near x47), a consumer-grade IMU, the IMU mounted on
         its side ("rotated": gravity along the IMU's x axis; the default is already upside
         down), half the static scatterers, another seed (other worlds and runs) and the
-        azimuth array phase sign flipped (`RadarConventions(array_phase_sign=-1)`).
+        azimuth array phase sign flipped (`RadarConventions(array_phase_sign=-1)`); and every
+        sensor error the calib files do not tell, the extrinsic error and the stamp offset
+        included (off by default).
         """
         kw = dict(
             seed=7,
@@ -94,6 +115,8 @@ class SimConfig(NamedTuple):
             scene_density=0.5,
             # Another board's azimuth array phase sign (docs/design.md §3: a calibration parameter).
             conventions=RadarConventions(array_phase_sign=-1),
+            extrinsic_error=True,
+            stamp_offset=True,
         )
         kw.update(overrides)
         return cls(**kw)
@@ -103,13 +126,17 @@ class SimConfig(NamedTuple):
         """Every random error off (the world and the motion stay the same).
 
         The receiver's channel errors and coupling stay on: they are deterministic, and the
-        set's calib/ describes them, so written frames stay consistent with it.
+        set's calib/ describes them, so written frames stay consistent with it. So do the
+        antenna's element patterns and near field (the board's physics); the extrinsic error
+        and the stamp offset (what the files get wrong) are off.
         """
         kw = dict(
             thermal_noise=False,
             imu_noise=False,
             gt_noise=False,
             stamp_jitter=False,
+            extrinsic_error=False,
+            stamp_offset=False,
         )
         kw.update(overrides)
         return cls(**kw)

@@ -41,6 +41,22 @@ above, i.e. 2 pi L / lambda_D) is multiplied by s_d, across loops and TX slots a
 fast-time beat tone keeps its sign. The I/Q order is applied when the int16 pairs are written
 (`Receiver`). The default is docs/design.md §3's convention.
 
+Per-element gains (`element_gains`, what the calib files do not tell): the formula above assumes
+identical isotropic elements and a plane wave. Each TX and RX element m additionally gets a
+complex gain G_m,k = (1 + eps_m(u_k)) exp(j (2 pi / lambda) nf_m,k) per path:
+- eps_m(u) = c_m . (u_y, u_z, u_y^2) (`ElementPatterns`): the element's own pattern relative to
+  the others (mutual coupling, the radome, feed lines), zero on boresight, where the phase
+  calibration was measured (`sim.calib`), and growing off it: an angle-dependent calibration
+  residual of about 3-5 degrees and 0.5 dB rms per virtual element at 45-60 degrees;
+- nf_m,k = |r_k u_k + e_m| - r_k - u_k . e_m: the exact spherical-wave path of element e_m
+  (position (0, s_az y_m, s_el z_m), the array-phase convention's signs) minus the plane-wave
+  term already in the array phase, for a scatterer at r_k = L_k / 2 (mid-frame; for a bistatic
+  ghost both legs are given that mean distance). About (|e|^2 - (u . e)^2) / (2 r): 10 cm of
+  the RX row at 2 m is 0.64 wavelengths; the whole range FFT lies inside the virtual array's
+  far-field distance 2 D^2 / lambda (15 m for D = 17 cm).
+Both are products of a TX and an RX factor, so they keep the separable form below (B_k[l, m]
+times the TX factor, A_k[q] times the RX factor).
+
 The sum over paths is separable per loop: with B_k[l, m] = a_k exp(j(slow + TX phase)),
 A_k[q] = exp(j RX phase) and F_k[l, n] = exp(j 2 pi nu_kl n),
 
@@ -166,6 +182,7 @@ def synthesize(
     workspace: Workspace | None = None,
     threads: int = 1,
     conventions: RadarConventions | None = None,
+    element_gain: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Noise-free baseband ADC samples of a sum of paths (module docstring), before receiver errors.
 
@@ -181,6 +198,8 @@ def synthesize(
             oversubscribe the cores.
         conventions: the board's sign conventions (module docstring; None: the default).
             Its I/Q order is not applied here but by `Receiver`.
+        element_gain: (TX (M, K), RX (Q, K)) complex gains per element and path
+            (`element_gains`); None: ideal identical elements and plane waves.
 
     Returns:
         (M, Q, L, N) complex64 (tx, rx, chirp, sample), a transposed view of a contiguous
@@ -219,6 +238,15 @@ def synthesize(
     b = _cis(slow + tx_cyc[None, :, :])
     b *= amplitude.astype(np.complex64)[None, None, :]
     rx = _cis(((geom.rx_yz * yz_sign) @ u_rx[:, 1:].T) / lam)  # (Q, K)
+    if element_gain is not None:
+        g_tx, g_rx = element_gain
+        if g_tx.shape != (M, K) or g_rx.shape != (Q, K):
+            raise ValueError(
+                f"synthesize: element_gain expected ({M}, {K}) and ({Q}, {K}), found "
+                f"{g_tx.shape} and {g_rx.shape}"
+            )
+        b *= g_tx.astype(np.complex64)[None, :, :]
+        rx *= g_rx.astype(np.complex64)
     # Fast time: beat tone per loop from the loop-mean path length (module docstring).
     frame_time = geom.slot_offsets[-1] - geom.slot_offsets[0]
     rate = (path_length[:, -1] - path_length[:, 0]) / frame_time  # mean dL/dt over the frame
@@ -246,6 +274,67 @@ def synthesize(
 
     run_split(loops, L, threads)
     return out.reshape(L, M, Q, N).transpose(1, 2, 0, 3)
+
+
+class ElementPatterns(NamedTuple):
+    """Each element's pattern relative to the ideal one: eps(u) = c . (u_y, u_z, u_y^2).
+
+    Attributes:
+        tx: (M, 3) complex coefficients of the TX elements; rx: (Q, 3) of the RX elements.
+    """
+
+    tx: np.ndarray
+    rx: np.ndarray
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, num_tx: int, num_rx: int, std: float = 0.05):
+        """Coefficients N(0, std^2 / 2) in real and imaginary part: |eps| about 0.04 (0.35 dB,
+        2.5 degrees) per element at 45 degrees azimuth, sqrt(2) that per virtual element."""
+
+        def draw(n):
+            return rng.normal(0, std / np.sqrt(2), (n, 3)) + 1j * rng.normal(
+                0, std / np.sqrt(2), (n, 3)
+            )
+
+        return cls(draw(num_tx), draw(num_rx))
+
+
+def element_gains(
+    geom: RadarGeometry,
+    path_length: np.ndarray,
+    u_tx: np.ndarray,
+    u_rx: np.ndarray,
+    patterns: ElementPatterns | None = None,
+    near_field: bool = False,
+    conventions: RadarConventions | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(TX (M, K), RX (Q, K)) complex per-element gains of the paths (module docstring), or None
+    when neither effect is on."""
+    if patterns is None and not near_field:
+        return None
+    conv = RadarConventions() if conventions is None else conventions
+    yz_sign = np.array([conv.array_phase_sign, conv.array_phase_sign_elevation], np.float64)
+    r = 0.5 * path_length[:, path_length.shape[1] // 2]  # (K,)
+    out = []
+    for yz, u, coef in (
+        (geom.tx_yz, u_tx, None if patterns is None else patterns.tx),
+        (geom.rx_yz, u_rx, None if patterns is None else patterns.rx),
+    ):
+        g = np.ones((yz.shape[0], u.shape[0]), np.complex128)
+        if coef is not None:
+            basis = np.stack([u[:, 1], u[:, 2], u[:, 1] ** 2], 0)  # (3, K)
+            g = g + coef @ basis
+        if near_field:
+            e = yz * yz_sign  # (n, 2) element (y, z) in the convention's signs
+            ue = e @ u[:, 1:].T  # (n, K) u . e
+            ee = np.einsum("ij,ij->i", e, e)[:, None]
+            # |r u + e| - r - u . e, written to keep its precision for |e| << r
+            rr = r[None, :]
+            d = np.sqrt(rr**2 + 2 * rr * ue + ee)
+            nf = (ee - ue**2) / (d + rr + ue)
+            g = g * np.exp(2j * np.pi * nf / geom.wavelength)
+        out.append(g)
+    return out[0], out[1]
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}

@@ -8,22 +8,29 @@ noise and stamps from (place, run, seed).
 
 Sensors and clocks (relative time tau = t - t0; t0 a Unix time per sequence):
 - radar frames at 5 Hz from tau = 0, host stamps with 1 ms jitter; each frame is synthesized at
-  its stamp (the stamp is the start of the first chirp, docs/design.md §3);
+  its stamp (the stamp is the start of the first chirp, docs/design.md §3), or, with
+  `SimConfig.stamp_offset`, U(5, 30) ms before it (`radar_times` are when frames are taken,
+  `radar_stamps` what is written);
 - IMU at 200 Hz over [-1 s, duration + 1 s], 20 us stamp jitter, sampled at its stamps;
 - ground-truth base poses at 10 Hz over [-0.5 s, duration + 0.5 s], sampled at the stamps, with
   SLAM-sized errors (5 mm and 0.1 degree white, 1 cm and 0.1 degree slow drift).
 
 `sim_truth.npz` (not part of the Coloradar layout; its presence marks a folder as simulated):
-- `radar_timestamps` (N,), `radar_velocity` (N, 3): the cascade origin's velocity in the cascade
-  frame at the radar stamps (the network's target, exact); `radar_angular_velocity` (N, 3)
-  (cascade frame), `radar_position` (N, 3), `radar_quaternion_xyzw` (N, 4) (world <- cascade);
+- `radar_timestamps` (N,): the written stamps; `radar_true_timestamps` (N,): when the frames
+  were taken (equal unless `stamp_offset`), `radar_stamp_offset` the difference;
+- `radar_velocity` (N, 3): the cascade origin's velocity in the cascade frame when each frame
+  was taken (the network's target, exact; the simulated cascade, `T_base_cascade_true`);
+  `radar_angular_velocity` (N, 3) (cascade frame), `radar_position` (N, 3),
+  `radar_quaternion_xyzw` (N, 4) (world <- cascade), at the same times;
 - `imu_timestamps` (M,), `imu_position` (M, 3), `imu_velocity` (M, 3) (IMU origin, world frame),
   `imu_quaternion_xyzw` (M, 4) (q_world_imu), `accel_bias`, `gyro_bias` (M, 3),
   `true_specific_force`, `true_angular_rate` (M, 3), `vibration_accel`, `vibration_gyro` (M, 3);
 - `gt_timestamps` (K,), `gt_position_true` (K, 3), `gt_quaternion_true_xyzw` (K, 4) (the poses
   before the SLAM errors were added);
-- `T_base_cascade`, `T_base_imu` (4, 4); `gravity`; the IMU noise parameters
-  (`accel_noise_density`, ...);
+- `T_base_cascade`, `T_base_imu` (4, 4): as written to calib/transforms;
+  `T_base_cascade_true`: the simulated one (differs with `extrinsic_error`); `gravity`; the IMU
+  noise parameters (`accel_noise_density`, ...); `accel_scale_misalignment`,
+  `gyro_scale_misalignment` (3, 3): the S of the sensed (I + S) x;
 - per frame (`FRAME_STATS`): `num_paths` (also as `total_paths`), `num_moving_paths` (also as
   `moving_paths`: paths on moving objects, their multipath ghosts included), `num_ghost_paths`,
   `num_floor_paths` (the clutter floor, `paths`), and the shares of the received power on them,
@@ -51,17 +58,28 @@ from scipy.spatial.transform import Rotation
 from ..coloradar import GroundTruth, ImuData, canonical_name, sim_data_root, write_sequence
 from ..coloradar.layout import PAPER_SPLITS, SIM_TRUTH_FILE
 from ._blas import single_threaded
-from .calib import CALIB_SEED, ensure_calib, simulated_calib
+from .calib import CALIB_SEED, element_patterns, ensure_calib, extrinsic_error, simulated_calib
 from .config import DEFAULT_TEST_DURATION, DEFAULT_TRAIN_DURATION, SimConfig
-from .fmcw import Receiver, Workspace, radar_geometry, synthesize
-from .imu import LONGBOARD_VIBRATION, ImuNoise, ImuTruth, simulate_imu
+from .fmcw import Receiver, Workspace, element_gains, radar_geometry, synthesize
+from .imu import (
+    HEEL_STRIKES,
+    LONGBOARD_VIBRATION,
+    PAVING_JOINT_SPACING,
+    PAVING_JOINTS,
+    SCALE_MISALIGNMENT,
+    ImuNoise,
+    ImuTruth,
+    heel_strike_times,
+    joint_times,
+    simulate_imu,
+)
 from .paths import FramePaths, frame_paths
 from .scene import PLACE_CODES, PLACE_MODELS, Scene, build_scene, place_route
 from .trajectory import GRAVITY, RIDE, WALK, make_trajectory, smooth_process
 
 log = logging.getLogger("egovel_jax.sim")
 
-SIM_VERSION = "1"
+SIM_VERSION = "2"  # 2: movers met ahead, ground bounce, clutter floor, sensor and IMU realism
 
 #: The paper's training and test sequences (Table I/II), the default simulated set with the
 #: validation runs below.
@@ -148,8 +166,14 @@ class SequenceSimulator:
         self.t0 = _T0_BASE + 86400.0 * self.code + 3600.0 * (8 + self.run) + 0.25
         T_bc = self.calib.T_base_cascade
         T_bi = self.calib.T_base_imu
+        # The simulated rig: the written cascade pose, unless it is wrong (extrinsic_error).
         self.R_base_cascade, self.p_base_cascade = T_bc.rotation, np.asarray(T_bc.translation)
+        if config.extrinsic_error:
+            R_d, dp = extrinsic_error(calib_seed)
+            self.R_base_cascade = self.R_base_cascade @ R_d
+            self.p_base_cascade = self.p_base_cascade + dp
         self.R_base_imu, self.p_base_imu = T_bi.rotation, np.asarray(T_bi.translation)
+        self.patterns = element_patterns(calib_seed) if config.element_patterns else None
 
         seed = config.seed
         d = config.duration
@@ -181,9 +205,14 @@ class SequenceSimulator:
 
         rng_stamps = self._rng(2)
         jit = config.stamp_jitter
-        self.radar_times = _stamps(
+        # Written radar stamps; the frames are taken `radar_latency` earlier (stamp_offset).
+        self.radar_stamps = _stamps(
             0.0, d, config.radar_rate, 20.0, 1e-3 if jit else 0.0, rng_stamps, self.t0
         )
+        self.radar_latency = (
+            float(self._rng(9).uniform(0.005, 0.030)) if config.stamp_offset else 0.0
+        )
+        self.radar_times = self.radar_stamps - self.radar_latency
         self.imu_times = _stamps(
             -1.0, d + 1.0, config.imu_rate, -15.0, 2e-5 if jit else 0.0, rng_stamps, self.t0
         )
@@ -203,9 +232,12 @@ class SequenceSimulator:
             density=config.scene_density,
             platform=(self._t_design, self._s_design),
         )
-        graded = ImuNoise.grade(
-            config.imu_grade, **(LONGBOARD_VIBRATION if self.place == "longboard" else {})
-        )
+        extra = dict(LONGBOARD_VIBRATION) if self.place == "longboard" else {}
+        if config.imu_scale_misalignment:
+            extra |= SCALE_MISALIGNMENT.get(config.imu_grade, {})  # (unknown: grade raises)
+        if config.imu_impulses:
+            extra |= PAVING_JOINTS if profile is RIDE else HEEL_STRIKES
+        graded = ImuNoise.grade(config.imu_grade, **extra)
         self.imu_noise = graded if config.imu_noise else ImuNoise.off()
 
     # -----------------------------------------------------------------------------------------
@@ -246,6 +278,18 @@ class SequenceSimulator:
             clutter_floor=self.config.clutter_floor,
         )
 
+    def element_gain(self, fp: FramePaths):
+        """The frame's per-element gains (`fmcw.element_gains`), None when both are off."""
+        return element_gains(
+            self.geom,
+            fp.path_length,
+            fp.u_tx,
+            fp.u_rx,
+            self.patterns,
+            self.config.near_field,
+            self.config.conventions,
+        )
+
     def adc_frame(self, i: int, paths: FramePaths | None = None) -> np.ndarray:
         """Frame i as written: int16 (tx, rx, chirp, sample, 2)."""
         fp = self.frame_paths(i) if paths is None else paths
@@ -261,6 +305,7 @@ class SequenceSimulator:
                 self._workspace,
                 threads=self.threads,
                 conventions=self.config.conventions,
+                element_gain=self.element_gain(fp),
             )
             if self.config.adc_scale != 1.0:  # the gain ahead of the ADC (noise: the receiver)
                 np.multiply(x, np.float32(self.config.adc_scale), out=x)
@@ -278,6 +323,7 @@ class SequenceSimulator:
                 fp.u_tx,
                 fp.u_rx,
                 conventions=self.config.conventions,
+                element_gain=self.element_gain(fp),
             )
         )
 
@@ -291,6 +337,14 @@ class SequenceSimulator:
                 stats[-1]["clipped_fraction"] = clipped_fraction(frame)
             yield frame
 
+    def impulse_times(self) -> np.ndarray:
+        """When the IMU's impulses happen: heel strikes on a walk, paving joints on a ride."""
+        t0, t1 = float(self.imu_times[0]), float(self.imu_times[-1])
+        if PLACE_MODELS[self.place].motion == "ride":
+            t = joint_times(self._t_design, self._s_design, PAVING_JOINT_SPACING)
+            return t[(t >= t0) & (t <= t1)]
+        return heel_strike_times(self.trajectory, t0, t1)
+
     def imu(self) -> tuple[ImuData, ImuTruth]:
         accel, gyro, truth = simulate_imu(
             self.trajectory,
@@ -299,6 +353,7 @@ class SequenceSimulator:
             self.p_base_imu,
             self.imu_noise,
             self._rng(4),
+            self.impulse_times() if self.imu_noise.impulse_accel > 0 else None,
         )
         return ImuData(self.t0 + self.imu_times, accel, gyro), truth
 
@@ -328,7 +383,9 @@ class SequenceSimulator:
         _, it = self.imu()
         _, gt_p, gt_q = self.groundtruth()
         out = {
-            "radar_timestamps": self.t0 + self.radar_times,
+            "radar_timestamps": self.t0 + self.radar_stamps,
+            "radar_true_timestamps": self.t0 + self.radar_times,
+            "radar_stamp_offset": np.float64(self.radar_latency),
             "radar_velocity": rk.velocity_sensor,
             "radar_angular_velocity": rk.omega_sensor,
             "radar_position": rk.position,
@@ -347,7 +404,10 @@ class SequenceSimulator:
             "gt_position_true": gt_p,
             "gt_quaternion_true_xyzw": gt_q,
             "T_base_cascade": self.calib.T_base_cascade.matrix(),
+            "T_base_cascade_true": _matrix(self.R_base_cascade, self.p_base_cascade),
             "T_base_imu": self.calib.T_base_imu.matrix(),
+            "accel_scale_misalignment": it.accel_scale_misalignment,
+            "gyro_scale_misalignment": it.gyro_scale_misalignment,
             "gravity": np.float64(GRAVITY),
         }
         for k, v in self.imu_noise._asdict().items():
@@ -374,6 +434,12 @@ class SequenceSimulator:
             "config": self.config.flags(),
             "t0": self.t0,
         }
+
+
+def _matrix(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, p
+    return T
 
 
 def clipped_fraction(frame: np.ndarray) -> float:
@@ -539,7 +605,7 @@ def simulate_sequence(
         frames = _with_callback(frames, progress_callback)
     write_sequence(
         seq_dir,
-        radar_timestamps=sim.t0 + sim.radar_times,
+        radar_timestamps=sim.t0 + sim.radar_stamps,
         adc_frames=frames,
         imu=imu,
         groundtruth=gt,
