@@ -123,18 +123,20 @@ class SimConfig(NamedTuple):
 
     @classmethod
     def noiseless(cls, **overrides) -> SimConfig:
-        """Every random error off (the world and the motion stay the same).
+        """Every error the calib files do not describe off (the world and the motion stay the
+        same): noise, jitter, and the sensor model's departures from what the estimators
+        assume (element patterns, near field, extrinsic error, stamp offset).
 
         The receiver's channel errors and coupling stay on: they are deterministic, and the
-        set's calib/ describes them, so written frames stay consistent with it. So do the
-        antenna's element patterns and near field (the board's physics); the extrinsic error
-        and the stamp offset (what the files get wrong) are off.
+        set's calib/ describes them, so written frames stay consistent with it.
         """
         kw = dict(
             thermal_noise=False,
             imu_noise=False,
             gt_noise=False,
             stamp_jitter=False,
+            element_patterns=False,
+            near_field=False,
             extrinsic_error=False,
             stamp_offset=False,
         )
