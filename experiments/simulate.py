@@ -5,6 +5,8 @@
 
 `--default-set` writes the paper's training, validation and test sequences to `data/sim/`
 (`make data`); existing sequences made with the same parameters are reused unless `--force`.
+The test sequences have the paper's lengths (100-170 s): the set is 12.1 GB of ADC frames, and
+it is refused up front where the disk cannot hold it (docs/simulator.md, the disk plan).
 Each sequence folder has the real Coloradar layout plus `sim_truth.npz` (the simulator's exact
 truth, not part of Coloradar); `calib/` beside them is shared by the whole set.
 """

@@ -14,6 +14,7 @@ from egovel_jax.sim import (
     SequenceSimulator,
     SimConfig,
     default_set,
+    default_set_bytes,
     read_truth,
     simulate_sequence,
 )
@@ -169,8 +170,17 @@ def test_default_set_is_the_papers_split():
     assert set(PAPER_SPLITS["train"]) == set(TRAIN_SEQUENCES)
     assert set(PAPER_SPLITS["val"]) == set(VAL_SEQUENCES)
     assert set(PAPER_SPLITS["test"]) == set(TEST_SEQUENCES)
+    # The test sequences at the paper's lengths (Table I), and their routes are long enough
+    # (SequenceSimulator raises otherwise); the disk plan of docs/simulator.md: 12.1 GB.
+    durations = dict(default_set())
+    paper = {"outdoors_run0": 100, "longboard_run2": 170, "longboard_run5": 170}
+    for name, at_least in (paper | {"edgar_army_run5": 150}).items():
+        assert durations[name] >= at_least
+        sim = SequenceSimulator(name, SimConfig(duration=durations[name], moving_objects=False))
+        assert sim.num_frames == 5 * at_least
     frames = sum(SequenceSimulator.frame_count(SimConfig(duration=d)) for _, d in default_set())
-    assert frames * 3_145_728 < 4.0e9  # the whole set stays under 4 GB
+    assert frames == 20 * 45 + 500 + 2 * 850 + 750
+    assert default_set_bytes() == frames * 3_145_728 < 12.5e9
     with pytest.raises(ValueError, match="duration_scale"):
         default_set(0.0)
 
@@ -195,3 +205,15 @@ def test_interrupted_run_leaves_nothing_that_reads_as_complete(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["calib"]  # no partial folder left behind
     res = simulate_sequence("ec_hallways1", tmp_path, SimConfig(duration=1.0), progress=False)
     assert not res.reused and open_sequence(res.path).num_frames == 5
+
+
+def test_default_set_refuses_a_disk_too_small(tmp_path, monkeypatch):
+    from collections import namedtuple
+
+    from egovel_jax.sim import generate
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(generate.shutil, "disk_usage", lambda p: usage(0, 0, 10**9))
+    with pytest.raises(OSError, match=r"needs 12.1 GB more.*1.0 GB free"):
+        generate.simulate_default_set(tmp_path, progress=False)
+    assert not list(tmp_path.iterdir())  # refused before writing anything

@@ -18,7 +18,7 @@ Typical use: `simulate_sequence("longboard2")` or `simulate_default_set()`.
 """
 
 from .calib import CALIB_SEED, ensure_calib, sim_transforms, simulated_calib
-from .config import DEFAULT_TEST_DURATION, DEFAULT_TRAIN_DURATION, SimConfig
+from .config import DEFAULT_TEST_DURATION, DEFAULT_TRAIN_DURATION, TEST_DURATIONS, SimConfig
 from .fmcw import RadarGeometry, Receiver, ReceiverModel, radar_geometry, synthesize
 from .generate import (
     SIM_VERSION,
@@ -28,6 +28,7 @@ from .generate import (
     SequenceSimulator,
     SimResult,
     default_set,
+    default_set_bytes,
     parse_sequence,
     read_truth,
     simulate_default_set,
@@ -60,6 +61,7 @@ __all__ = [
     "SequenceSimulator",
     "SimConfig",
     "SimResult",
+    "TEST_DURATIONS",
     "TEST_SEQUENCES",
     "TRAIN_SEQUENCES",
     "Trajectory",
@@ -67,6 +69,7 @@ __all__ = [
     "WALK",
     "build_scene",
     "default_set",
+    "default_set_bytes",
     "ensure_calib",
     "frame_paths",
     "parse_sequence",

@@ -13,10 +13,20 @@ from typing import NamedTuple
 from ..coloradar.types import RadarConventions
 from .paths import RadarModel
 
-#: Default durations (s): 45 frames per training / validation and 70 per test sequence,
-#: 1180 frames in all (3.7 GB of ADC frames).
+#: Default durations (s): 45 frames per training / validation sequence (the network trains on
+#: `cube_dataset`'s 40 s sequences; these feed the dataset's validation split and the sources'
+#: noise fits), and the paper's lengths (Table I) for the test sequences (`TEST_DURATIONS`):
+#: 900 + 2950 frames, 12.1 GB of ADC frames (docs/simulator.md, the disk plan).
 DEFAULT_TRAIN_DURATION = 9.0
-DEFAULT_TEST_DURATION = 14.0
+#: A test sequence's duration where `TEST_DURATIONS` does not give one.
+DEFAULT_TEST_DURATION = 100.0
+#: The paper's test sequences at (at least) their lengths in Table I.
+TEST_DURATIONS = {
+    "outdoors_run0": 100.0,
+    "longboard_run2": 170.0,
+    "longboard_run5": 170.0,
+    "edgar_army_run5": 150.0,
+}
 
 
 class SimConfig(NamedTuple):

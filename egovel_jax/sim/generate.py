@@ -47,6 +47,7 @@ import io
 import json
 import logging
 import os
+import shutil
 import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -59,7 +60,7 @@ from ..coloradar import GroundTruth, ImuData, canonical_name, sim_data_root, wri
 from ..coloradar.layout import PAPER_SPLITS, SIM_TRUTH_FILE
 from ._blas import single_threaded
 from .calib import CALIB_SEED, element_patterns, ensure_calib, extrinsic_error, simulated_calib
-from .config import DEFAULT_TEST_DURATION, DEFAULT_TRAIN_DURATION, SimConfig
+from .config import DEFAULT_TEST_DURATION, DEFAULT_TRAIN_DURATION, TEST_DURATIONS, SimConfig
 from .fmcw import Receiver, Workspace, element_gains, radar_geometry, synthesize
 from .imu import (
     HEEL_STRIKES,
@@ -625,12 +626,24 @@ def _with_callback(it, cb):
 
 def default_set(duration_scale: float = 1.0) -> list[tuple[str, float]]:
     """(sequence, duration) of the default simulated set: the paper's training and test
-    sequences and one validation run per training place."""
+    sequences (these at the paper's lengths, `TEST_DURATIONS`) and one validation run per
+    training place."""
     if not duration_scale > 0:
         raise ValueError(f"duration_scale: expected > 0, found {duration_scale}")
     return [
         (s, DEFAULT_TRAIN_DURATION * duration_scale) for s in TRAIN_SEQUENCES + VAL_SEQUENCES
-    ] + [(s, DEFAULT_TEST_DURATION * duration_scale) for s in TEST_SEQUENCES]
+    ] + [(s, TEST_DURATIONS.get(s, DEFAULT_TEST_DURATION) * duration_scale) for s in TEST_SEQUENCES]
+
+
+#: Bytes of one ADC frame on disk (12 TX x 16 RX x 16 chirps x 256 samples x 2 int16).
+FRAME_BYTES = 3_145_728
+
+
+def default_set_bytes(duration_scale: float = 1.0) -> int:
+    """Bytes the default set's ADC frames take (the rest of a sequence is under 1 % of it)."""
+    return FRAME_BYTES * sum(
+        SequenceSimulator.frame_count(SimConfig(duration=d)) for _, d in default_set(duration_scale)
+    )
 
 
 def _worker(args):
@@ -665,6 +678,7 @@ def simulate_default_set(
     """
     out_root = Path(out_root) if out_root is not None else sim_data_root()
     jobs = default_set(duration_scale)
+    _check_free_space(out_root, jobs, force)
     workers = min(workers or min(2, os.cpu_count() or 1), len(jobs))
     # The calib folder is shared: write (or check) it once before the workers start.
     ensure_calib(out_root, simulated_calib(calib_seed)[0], force=force)
@@ -696,6 +710,24 @@ def simulate_default_set(
     if bar is not None:
         bar.close()
     return results
+
+
+def _check_free_space(out_root: Path, jobs, force: bool) -> None:
+    """Refuse to start a set the disk cannot hold (sequences already there are reused)."""
+    need = 0
+    for name, d in jobs:
+        if force or not (out_root / name / SIM_TRUTH_FILE).is_file():
+            need += FRAME_BYTES * SequenceSimulator.frame_count(SimConfig(duration=d))
+    probe = out_root
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if need > free:
+        raise OSError(
+            f"{out_root}: the default set needs {need / 1e9:.1f} GB more of ADC frames, "
+            f"{free / 1e9:.1f} GB free (docs/simulator.md: the disk plan; a smaller set with "
+            f"--duration-scale)"
+        )
 
 
 def _run_parallel(jobs, configs, out_root, force, calib_seed, workers, bar):
