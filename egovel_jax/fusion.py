@@ -1,4 +1,4 @@
-"""One sequence end to end: network on every frame, the EKF variants, metrics (DESIGN 8).
+"""One sequence end to end: network on every frame, the EKF variants, metrics (docs/design.md §8).
 
 `fuse_sequence` is what `python -m experiments.fuse --seq outdoor0` runs. Methods, all scored at
 the radar stamps in the radar frame:
@@ -7,6 +7,8 @@ the radar stamps in the radar frame:
 - `cvrdcnet`: the network's velocity alone (its covariance is scored too);
 - `cvrdcnet_ekf_vm`: the EKF fed the network's velocity with a fixed R = sigma^2 I;
 - `cvrdcnet_ekf_vm_sigma`: the EKF fed the network's velocity and covariance Sigma_k;
+- `cvrdcnet_ekf_vm_sigma_cal` (when the run has a `sigma_map.json`): the same with Sigma_k
+  through the per-axis map learned through the filter (`egovel_jax.sigma_calibration`);
 - with `classical=True`: `doppler_lsq` (CFAR point cloud -> REVE RANSAC-LSQ, its covariance
   from the residuals; failed frames are NaN, scored as missing) and `doppler_lsq_ekf` (the same
   EKF fed those velocities and covariances, RIO-like).
@@ -34,7 +36,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm.auto import tqdm
 
-from . import coloradar, ekf, groundtruth, metrics
+from . import coloradar, ekf, groundtruth, metrics, sigma_calibration
 from .coloradar import layout
 from .dataset import target_velocity
 from .ekf import FilterParams
@@ -51,6 +53,9 @@ DATA_INIT_TILT_STD = 0.03
 FILTER_METHODS = ("imu_only", "cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma")
 METHODS = ("cvrdcnet", *FILTER_METHODS)
 CLASSICAL_METHODS = ("doppler_lsq", "doppler_lsq_ekf")
+#: The EKF fed the network's Sigma through the run's learned map (`egovel_jax.sigma_calibration`;
+#: only when the run has a `sigma_map.json`).
+CALIBRATED_METHOD = "cvrdcnet_ekf_vm_sigma_cal"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,6 +363,7 @@ def run_methods(
     classical: tuple[np.ndarray, np.ndarray] | None = None,
     noise: SourceNoise = DEFAULT_NOISE,
     reports: dict | None = None,
+    sigma_map=None,
 ) -> dict[str, MethodEstimate]:
     """Run the filter variants and assemble every method's estimates.
 
@@ -371,6 +377,8 @@ def run_methods(
             its covariance is calibrated with `noise` first.
         noise: the sources' noise models (`SourceNoise.load(run_dir)`).
         reports: if given, filled with each filter method's `_filter_report`.
+        sigma_map: the run's `sigma_calibration.SigmaMap`, to add `cvrdcnet_ekf_vm_sigma_cal`
+            (the network's Sigma through the map, scale 1).
     """
     R_IR, p_IR = imu_radar_extrinsics(seq.calib)
     t_radar = seq.radar_timestamps
@@ -383,6 +391,14 @@ def run_methods(
     }
     runs = {name: inputs for name in params}
     runs["imu_only"] = inputs._replace(radar_valid=np.zeros_like(np.asarray(inputs.radar_valid)))
+    if sigma_map is not None:
+        from .sigma_calibration import apply_map
+
+        params[CALIBRATED_METHOD] = base._replace(
+            network_cov_scale=base.network_cov_scale * 0.0 + 1.0
+        )
+        mapped = apply_map(sigma_map, jnp.asarray(inputs.radar_covariance, jnp.float32))
+        runs[CALIBRATED_METHOD] = inputs._replace(radar_covariance=mapped)
     start_source = "groundtruth" if cfg.init == "groundtruth" else "cvrdcnet"
     if classical is not None:
         classical = (classical[0], noise.calibrate_lsq(classical[1]))
@@ -451,7 +467,8 @@ def run_methods(
             ref.radar_quaternion_xyzw,
             _nees(mean, cov, truth),
         )
-    order = METHODS + (CLASSICAL_METHODS if classical is not None else ())
+    order = METHODS + ((CALIBRATED_METHOD,) if sigma_map is not None else ())
+    order += CLASSICAL_METHODS if classical is not None else ()
     return {m: out_est[m] for m in order}
 
 
@@ -562,7 +579,10 @@ def fuse_sequence(
     lsq = doppler_lsq_predictions(seq, progress=progress) if classical else None
     noise = SourceNoise.load(run_dir)
     reports: dict = {}
-    estimates = run_methods(seq, net_mean, net_cov, truth, cfg, lsq, noise, reports)
+    sigma_map = sigma_calibration.load(run_dir)
+    estimates = run_methods(
+        seq, net_mean, net_cov, truth, cfg, lsq, noise, reports, sigma_map=sigma_map
+    )
     gt_p, gt_q = _radar_truth_trajectory(seq, seq.radar_timestamps)
     summary = {
         "sequence": seq.name,
