@@ -117,7 +117,7 @@ def test_extrinsic_error_and_stamp_offset_are_what_the_files_do_not_say():
 
 
 def test_imu_scale_misalignment_and_the_measurement_equation():
-    for grade, scale in (("tactical", 5e-4), ("consumer", 1e-2)):
+    for grade, scale in (("tactical", 5e-4), ("consumer", 3e-3)):
         sim = SequenceSimulator("outdoors_run1", SimConfig(duration=3.0, imu_grade=grade))
         imu, t = sim.imu()
         for S in (t.accel_scale_misalignment, t.gyro_scale_misalignment):

@@ -47,7 +47,7 @@ complex gain G_m,k = (1 + eps_m(u_k)) exp(j (2 pi / lambda) nf_m,k) per path:
 - eps_m(u) = c_m . (u_y, u_z, u_y^2) (`ElementPatterns`): the element's own pattern relative to
   the others (mutual coupling, the radome, feed lines), zero on boresight, where the phase
   calibration was measured (`sim.calib`), and growing off it: an angle-dependent calibration
-  residual of about 3-5 degrees and 0.5 dB rms per virtual element at 45-60 degrees;
+  residual of 3.3-4.4 degrees and 0.6-0.7 dB rms per virtual element at 45-60 degrees;
 - nf_m,k = |r_k u_k + e_m| - r_k - u_k . e_m: the exact spherical-wave path of element e_m
   (position (0, s_az y_m, s_el z_m), the array-phase convention's signs) minus the plane-wave
   term already in the array phase, for a scatterer at r_k = L_k / 2 (mid-frame; for a bistatic
@@ -287,9 +287,10 @@ class ElementPatterns(NamedTuple):
     rx: np.ndarray
 
     @classmethod
-    def draw(cls, rng: np.random.Generator, num_tx: int, num_rx: int, std: float = 0.05):
-        """Coefficients N(0, std^2 / 2) in real and imaginary part: |eps| about 0.04 (0.35 dB,
-        2.5 degrees) per element at 45 degrees azimuth, sqrt(2) that per virtual element."""
+    def draw(cls, rng: np.random.Generator, num_tx: int, num_rx: int, std: float = 0.08):
+        """Coefficients N(0, std^2 / 2) in real and imaginary part: per virtual element (a TX
+        times an RX factor) 1 degree and 0.2 dB rms at 15 degrees azimuth, 3.3 degrees and
+        0.56 dB at 45, 4.4 degrees and 0.7 dB at 60 (the default board, `calib`)."""
 
         def draw(n):
             return rng.normal(0, std / np.sqrt(2), (n, 3)) + 1j * rng.normal(
