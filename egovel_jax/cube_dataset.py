@@ -120,8 +120,12 @@ def training_plan(
         for k in range(-(-frames // per_sequence)):
             world = base + 100 * seed + k
             plan.append(
-                SequencePlan(split, runs[k % len(runs)], randomised_config(rng, duration, world),
-                             int(rng.integers(1, 2**31)))  # fmt: skip
+                SequencePlan(
+                    split,
+                    runs[k % len(runs)],
+                    randomised_config(rng, duration, world),
+                    int(rng.integers(1, 2**31)),
+                )  # fmt: skip
             )
     return plan
 
@@ -201,7 +205,7 @@ def simulate_cube_dataset(
     out_path: str | os.PathLike,
     plan: Sequence[SequencePlan],
     *,
-    cube_config: CubeConfig = CubeConfig.cpu(),
+    cube_config: CubeConfig | None = None,
     workers: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
@@ -212,7 +216,7 @@ def simulate_cube_dataset(
     Args:
         out_path: the .h5 file to write; its parts go to `<out_path>.parts/`.
         plan: the sequences (`training_plan`).
-        cube_config: the network input to store.
+        cube_config: the network input to store (default `CubeConfig.cpu()`).
         workers: simulator processes (default: the CPU count, at most 2).
         overwrite: replace an existing file.
         progress: a tqdm bar over frames.
@@ -222,6 +226,7 @@ def simulate_cube_dataset(
         The path written.
     """
     out_path = Path(out_path)
+    cube_config = CubeConfig.cpu() if cube_config is None else cube_config
     if out_path.exists() and not overwrite:
         raise FileExistsError(f"{out_path}: already exists (pass overwrite=True to rebuild)")
     if not plan or not any(p.split == "train" for p in plan):
@@ -250,13 +255,14 @@ def assemble_finished(
     out_path: str | os.PathLike,
     plan: Sequence[SequencePlan],
     *,
-    cube_config: CubeConfig = CubeConfig.cpu(),
+    cube_config: CubeConfig | None = None,
     progress: bool = True,
 ) -> Path:
     """Assemble the sequences of `plan` whose parts are complete into `out_path` (a smaller
     training set from a build that was stopped, or is still running); the parts are kept, so
     the build can go on later."""
     out_path = Path(out_path)
+    cube_config = CubeConfig.cpu() if cube_config is None else cube_config
     parts = out_path.with_name(out_path.name + ".parts")
     done = []
     for k, entry in enumerate(plan):
@@ -325,8 +331,15 @@ def _assemble(out_path: Path, plan, parts: list[Path], cube_config, progress: bo
             out["norm/velocity_max"] = np.maximum(train_v.max(axis=0), train_v.min(axis=0) + 1)
             out.attrs["cube_config"] = json.dumps(dataclasses.asdict(cube_config))
             out.attrs["sequences"] = json.dumps(
-                [{"split": p.split, "name": p.name, "calib_seed": p.calib_seed,
-                  "config": p.config.flags()} for p in plan]  # fmt: skip
+                [
+                    {
+                        "split": p.split,
+                        "name": p.name,
+                        "calib_seed": p.calib_seed,
+                        "config": p.config.flags(),
+                    }
+                    for p in plan
+                ]  # fmt: skip
             )
             out.attrs["complete"] = True
         os.replace(tmp, out_path)

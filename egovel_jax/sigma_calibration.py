@@ -233,12 +233,20 @@ def calibrate_run(
     report = {
         "sequences": list(sequences),
         "objective": {"start": history[0], "end": float(min(history)), "steps": len(history)},
-        "before": {**consistency(np.asarray(apply_map(start, jnp.asarray(cov, jnp.float32)),
-                                            np.float64), mean, truth),
-                   "filter_nis_mean": filter_nis(start, problem)},  # fmt: skip
-        "after": {**consistency(np.asarray(apply_map(fitted, jnp.asarray(cov, jnp.float32)),
-                                           np.float64), mean, truth),
-                  "filter_nis_mean": filter_nis(fitted, problem)},  # fmt: skip
+        "before": {
+            **consistency(
+                np.asarray(apply_map(start, jnp.asarray(cov, jnp.float32)), np.float64), mean, truth
+            ),
+            "filter_nis_mean": filter_nis(start, problem),
+        },  # fmt: skip
+        "after": {
+            **consistency(
+                np.asarray(apply_map(fitted, jnp.asarray(cov, jnp.float32)), np.float64),
+                mean,
+                truth,
+            ),
+            "filter_nis_mean": filter_nis(fitted, problem),
+        },  # fmt: skip
         "fit": dataclasses.asdict(config),
     }
     save(fitted, run_dir, report)

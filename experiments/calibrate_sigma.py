@@ -34,12 +34,20 @@ def parse_args(argv: list[str] | None = None) -> CalibrateSigmaArgs:
 
     p = argparse.ArgumentParser(prog="python -m experiments.calibrate_sigma", description=__doc__)
     p.add_argument("--checkpoint", type=Path, default=CalibrateSigmaArgs.checkpoint)
-    p.add_argument("--seqs", nargs="+", default=list(TRAIN_SEQUENCES + VAL_SEQUENCES),
-                   help="sequences with ground truth to fit on (default: training + validation)")
+    p.add_argument(
+        "--seqs",
+        nargs="+",
+        default=list(TRAIN_SEQUENCES + VAL_SEQUENCES),
+        help="sequences with ground truth to fit on (default: training + validation)",
+    )
     p.add_argument("--steps", type=int, default=CalibrateSigmaArgs.steps, help="Adam steps")
     p.add_argument("--learning-rate", type=float, default=CalibrateSigmaArgs.learning_rate)
-    p.add_argument("--no-power", dest="fit_power", action="store_false",
-                   help="fit scale and floor only (the power stays 1)")
+    p.add_argument(
+        "--no-power",
+        dest="fit_power",
+        action="store_false",
+        help="fit scale and floor only (the power stays 1)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
     if a.steps < 1 or not a.learning_rate > 0:

@@ -51,7 +51,9 @@ def test_stored_cubes_are_the_frame_normalised_network_input(built):
         rms = np.sqrt(np.mean(np.abs(raw.astype(np.complex128)) ** 2, axis=(1, 2, 3)))
         rows = np.flatnonzero(ds.sequence_id == 1)
         got = ds.cubes(rows)
-        np.testing.assert_allclose(got, raw / rms[:, None, None, None], atol=2e-3 * np.abs(got).max())
+        np.testing.assert_allclose(
+            got, raw / rms[:, None, None, None], atol=2e-3 * np.abs(got).max()
+        )
         truth = sim.radar_kinematics(sim.radar_times).velocity_sensor
         np.testing.assert_allclose(ds.velocity[rows], truth, rtol=1e-6, atol=1e-6)
         # Velocity statistics from the training split only.
@@ -89,9 +91,11 @@ def test_a_killed_build_keeps_finished_sequences_and_resumes(tmp_path, monkeypat
         assert ds.num_frames("train") + ds.num_frames("val") == 4
     out.unlink()
     monkeypatch.setattr(cd, "_simulate_part", real)
+    monkeypatch.setattr(cd.shutil, "rmtree", lambda path: None)  # keep the parts to look at
     cd.simulate_cube_dataset(out, plan, workers=1, progress=False)
-    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items() if p.exists()) or not parts.exists()
-    assert not parts.exists() and not list(tmp_path.glob(".*tmp"))
+    # The finished parts were reused, not simulated again; the missing one was made.
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())
+    assert len(list(parts.glob("*.h5"))) == 3 and not list(tmp_path.rglob(".*tmp"))
     with cd.CubeDataset(out) as ds:
         assert ds.num_frames("train") == 4 and ds.num_frames("val") == 2
 

@@ -36,6 +36,7 @@ def cubes_by_level():
     sim = SequenceSimulator("outdoors_run0", SimConfig(duration=0.4))
     adc = np.stack([sim.adc_frame(i) for i in range(2)])
     assert np.abs(adc).max() * 10 < 32767
+
     def cube_fn(level):
         coupling = dataclasses.replace(sim.calib.coupling, data=sim.calib.coupling.data * level)
         return make_cube_fn(dataclasses.replace(sim.calib, coupling=coupling), CubeConfig.cpu())

@@ -30,7 +30,10 @@ CPU = CubeConfig.cpu()
 GROUPS = CPU.beam_groups
 
 
-def scatterer_frame(r0, v, u, conventions=RadarConventions()):
+DEFAULT_CONVENTIONS = RadarConventions()
+
+
+def scatterer_frame(r0, v, u, conventions=DEFAULT_CONVENTIONS):
     """One scatterer in the documented signal model (docs/conventions.md), independent of the
     cube code: TX m of loop l fires at (l * 12 + m) Tc; array phase with the board's signs."""
     wf, ant = ti_cascade_waveform(), ti_cascade_antenna()

@@ -243,7 +243,7 @@ def test_train_writes_metrics_curve_and_checkpoints(uninterrupted):
     best = min(range(4), key=lambda i: records[i]["val_loss"]) + 1
     assert r.best_epoch == best
     steps = sorted(int(p.name) for p in (r.run_dir / "checkpoints").iterdir() if p.name.isdigit())
-    assert steps == sorted({best, 3, 4})  # the best and the two latest (orbax LatestN(2) + BestN(1))
+    assert steps == sorted({best, 3, 4})  # the best and the two latest (LatestN(2) + BestN(1))
     cfg = json.loads((r.run_dir / "config.json").read_text())
     assert cfg["name"] == "tiny" and cfg["model"]["range_bins"] == 4 and cfg["seed"] == 0
 

@@ -70,8 +70,8 @@ class ModelConfig:
             fixed per-range scale (the training split's peak), as the paper's min-max
             normalisation does (checkpoints written before this option read as "dataset").
         compression_floor, compression_scale: `log_compress`'s floor (in normalised input units:
-            1 is the frame's RMS under "frame" (its median cell is ~0.6); under "dataset" the median cell is
-            ~0.01) and scale.
+            1 is the frame's RMS under "frame", where the median cell is ~0.6; under "dataset"
+            the median cell is ~0.01) and scale.
         head_init_scale: the heads' linear layers start with weights of std
             `head_init_scale / sqrt(fan_in)`, so the first predictions stay near the biases
             (the flattened magnitudes they read are all positive, and a unit-variance start puts

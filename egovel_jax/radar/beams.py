@@ -31,7 +31,8 @@ keeps what the velocity needs, at about the same number of cells:
 Steering: a plane wave from unit direction u gives channel c the phase
 `(2 pi / lambda)(s_az u_y y_c + s_el u_z z_c)` (docs/conventions.md); beam (g, k) sums
 `w_c exp(-j (2 pi / lambda)(s_az u_y,k (y_c - y_g) + s_el u_z,g (z_c - z_g))) x_c`, w the
-group's taper normalised to sum 1 and (y_g, z_g) its weighted centroid. lambda is the waveform's start-frequency wavelength, the positions those of
+group's taper normalised to sum 1 and (y_g, z_g) its weighted centroid. lambda is the
+waveform's start-frequency wavelength, the positions those of
 `axes.virtual_array_positions`.
 """
 
@@ -112,8 +113,8 @@ def beam_weights(
     """(doppler_bins, V, (1 + E) * A) complex128: TDM compensation and beamforming in one.
 
     `out[d, c, g * A + k] = exp(-j phi_tdm(v_d, m_c)) w_g[c]
-    exp(-j (2 pi / lambda)(s_az u_y,k (y_c - y_g) + s_el u_z,g (z_c - z_g)))`, group g = 0 the azimuth row
-    (u_z = 0), g = 1..E the elevation beams (module docstring).
+    exp(-j (2 pi / lambda)(s_az u_y,k (y_c - y_g) + s_el u_z,g (z_c - z_g)))`, group g = 0 the
+    azimuth row (u_z = 0), g = 1..E the elevation beams (module docstring).
     """
     wf, ant, conv = calib.waveform, calib.antenna, calib.conventions
     pos = virtual_array_positions(ant)  # (V, 3) m
