@@ -1,4 +1,4 @@
-"""IMU noise models for the filter, from datasheets (DESIGN 12: not from our simulator).
+"""IMU noise models for the filter, from datasheets (docs/design.md §12: not from our simulator).
 
 The filter needs four continuous-time densities (white noise and bias random walk of the gyro
 and the accelerometer) and, for its initial covariance, the 1-sigma turn-on bias. Each preset

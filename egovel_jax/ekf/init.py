@@ -1,4 +1,4 @@
-"""Initial filter states with a documented prior covariance P0 (DESIGN 7, issue 5).
+"""Initial filter states with a documented prior covariance P0 (docs/design.md §7, issue 5).
 
 P0 is diagonal in the error state `[dtheta (world frame), dv, db_g, db_a]`:
 `diag(tilt^2, tilt^2, yaw^2, vel^2 x3, gyro_bias^2 x3, accel_bias^2 x3)`, where dtheta_x and

@@ -1,7 +1,8 @@
 """Filter inputs: the IMU and radar streams and the static step schedule that merges them.
 
 `run_filter` is a two-level `lax.scan`: an outer scan over intervals, each closed by a radar
-update (or by none), and, inside it, the IMU propagation steps of that interval (DESIGN 7). A
+update (or by none), and, inside it, the IMU propagation steps of that interval
+(docs/design.md §7). A
 radar frame is applied at its own stamp: the IMU step that straddles a radar stamp is split into
 two sub-steps. Every (sub-)step uses the IMU reading linearly interpolated at its midpoint (the
 midpoint rule, second-order accurate; the IMU signal is taken as piecewise linear between
@@ -345,7 +346,7 @@ def make_filter_inputs(
     Returns:
         FilterInputs. Radar frames outside [first, last] IMU stamp are marked invalid (logged).
 
-    Logged, not refused (DESIGN 11): invalid or non-finite IMU rows (held), IMU gaps longer
+    Logged, not refused (docs/design.md §11): invalid or non-finite IMU rows (held), IMU gaps longer
     than 10x the median step up to `max_imu_gap` (propagated across), radar
     frames outside the IMU span (invalid), non-finite radar velocities (skipped by the filter),
     covariances that are not symmetric positive definite, a radar dropout (an interval between

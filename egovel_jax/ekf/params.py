@@ -102,7 +102,7 @@ def make_params(
     health_warmup=0.0,
     dtype=None,
 ) -> FilterParams:
-    """Build `FilterParams`, broadcasting scalars (defaults: a 3DM-GX5-25-class IMU, DESIGN 9).
+    """Build `FilterParams`, broadcasting scalars (defaults: a 3DM-GX5-25 IMU, docs/design.md §9).
 
     Args:
         gyro_noise_density, accel_noise_density, gyro_bias_random_walk,
