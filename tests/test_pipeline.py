@@ -12,9 +12,15 @@ import jax
 import numpy as np
 import pytest
 
-from egovel_jax import dataset
+from egovel_jax import dataset, sigma_calibration
 from egovel_jax import train as T
-from egovel_jax.fusion import CLASSICAL_METHODS, FILTER_METHODS, METHODS, format_table
+from egovel_jax.fusion import (
+    CALIBRATED_METHOD,
+    CLASSICAL_METHODS,
+    FILTER_METHODS,
+    METHODS,
+    format_table,
+)
 from egovel_jax.nn.config import ModelConfig
 from egovel_jax.radar import CubeConfig
 from egovel_jax.sim import SimConfig, simulate_sequence
@@ -57,6 +63,10 @@ def pipeline(tmp_path_factory):
     with dataset.open_dataset(ds_path, cube_config=TINY.cube) as src:
         T.train(TINY, src, root / "run", progress=False)
     calibrate_from_dataset(ds_path, root / "run", progress=False)
+    sigma_calibration.calibrate_run(
+        root / "run", [str(root / "outdoors_run7")], sigma_calibration.FitConfig(steps=3),
+        progress=False,
+    )  # fmt: skip
     out = root / "out"
     from experiments.evaluate import EvaluateArgs, run
 
@@ -64,7 +74,7 @@ def pipeline(tmp_path_factory):
     return summary, out, root
 
 
-ALL = (*METHODS, *CLASSICAL_METHODS)
+ALL = (*METHODS, CALIBRATED_METHOD, *CLASSICAL_METHODS)  # the run has a sigma map
 
 
 def test_fuse_outputs(pipeline):
@@ -203,6 +213,19 @@ def test_fusion_never_hurts(pipeline):
     for fused, source in (("doppler_lsq_ekf", "doppler_lsq"),):
         bound = 1.1 * np.minimum(np.asarray(m[source]["mae"]), imu) + 0.02
         assert np.all(np.asarray(m[fused]["mae"]) <= bound), (fused, m[fused]["mae"], bound)
+
+
+def test_sigma_map_is_stored_with_the_run_and_fused(pipeline):
+    """calibrate_run writes sigma_map.json (map + before/after consistency) and fusion then
+    runs cvrdcnet_ekf_vm_sigma_cal: the network's Sigma through that map, scale 1."""
+    summary, out, root = pipeline
+    stored = json.loads((root / "run" / sigma_calibration.FILE_NAME).read_text())
+    assert set(stored["report"]) >= {"before", "after", "objective", "sequences"}
+    assert stored["report"]["objective"]["end"] <= stored["report"]["objective"]["start"]
+    m = summary["sequences"]["outdoors_run0"]["methods"]
+    assert CALIBRATED_METHOD in m and np.all(np.isfinite(m[CALIBRATED_METHOD]["mae"]))
+    fuse = json.loads((out / "outdoors_run0" / "fuse.json").read_text())
+    assert CALIBRATED_METHOD in fuse["methods"]
 
 
 def test_source_noise_is_fitted_and_reported(pipeline):
