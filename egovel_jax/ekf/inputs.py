@@ -2,11 +2,10 @@
 
 `run_filter` is a two-level `lax.scan`: an outer scan over intervals, each closed by a radar
 update (or by none), and, inside it, the IMU propagation steps of that interval
-(docs/design.md §7). A
-radar frame is applied at its own stamp: the IMU step that straddles a radar stamp is split into
-two sub-steps. Every (sub-)step uses the IMU reading linearly interpolated at its midpoint (the
-midpoint rule, second-order accurate; the IMU signal is taken as piecewise linear between
-samples). The split is computed here, once, in float64 NumPy:
+(docs/design.md §7). A radar frame is applied at its own stamp: the IMU step that straddles a
+radar stamp is split into two sub-steps. Every (sub-)step uses the IMU reading linearly
+interpolated at its midpoint (the midpoint rule, second-order accurate; the IMU signal is taken
+as piecewise linear between samples). The split is computed here, once, in float64 NumPy:
 
 - absolute Unix stamps (~1.6e9 s) cannot be differenced in float32 (a float32 ulp at 1.6e9 is
   128 s, and even relative stamps lose 0.25 ms after an hour), so every step length `dt` is
