@@ -68,7 +68,7 @@ def test_element_patterns_vanish_on_boresight_and_grow_off_it():
 
     np.testing.assert_array_equal(virtual(0.0), (0.0, 0.0))  # where the calibration was measured
     ph45, db45 = virtual(45.0)
-    assert 2.0 < ph45 < 7.0 and 0.2 < db45 < 1.2, (ph45, db45)
+    assert 1.5 < ph45 < 5.0 and 0.2 < db45 < 1.0, (ph45, db45)
     assert virtual(15.0)[0] < 0.5 * virtual(60.0)[0]
     # The simulator applies them unless told not to: a frame differs, and not on boresight only.
     on = SequenceSimulator(

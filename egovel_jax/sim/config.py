@@ -62,7 +62,7 @@ class SimConfig(NamedTuple):
             "upside_down", "rotated", "upright"), written to `calib/transforms/base_to_imu.txt`.
         scene_density: scales the number of static scatterers (`scene.scale_density`).
         element_patterns: each antenna element's own pattern (`calib.element_patterns`): an
-            angle-dependent calibration residual, zero on boresight, 3.3-4.4 degrees rms per
+            angle-dependent calibration residual, zero on boresight, 2.1-2.8 degrees rms per
             virtual element at 45-60 degrees.
         near_field: the exact spherical wavefront at every element instead of a plane wave
             (`fmcw.element_gains`).
