@@ -2,9 +2,13 @@
 
 The simulator is the embedded default when real Coloradar is absent. It aims to make the learning
 problem as hard as the real one for the right physical reasons: an FMCW TDM-MIMO signal model of
-the TI cascade with aliasing Doppler, dense static clutter and extended objects, moving objects,
-multipath in the mine, per-channel receiver errors and coupling (written to the calib files), an
-IMU mounted upside down with realistic noise, SLAM-like ground truth and jittered stamps.
+the TI cascade with aliasing Doppler, dense static clutter and extended objects, moving objects
+met ahead of and across the platform, multipath off walls, floors and the ground, a clutter
+floor, open stretches with few returns, per-channel receiver errors and coupling (written to the
+calib files), per-element antenna patterns and the near-field wavefront (not written: what the
+calib files do not tell), optionally extrinsic and stamp errors, an IMU mounted upside down with
+noise, biases, scale and misalignment errors, heel strikes and deck vibration, SLAM-like ground
+truth and jittered stamps. docs/simulator.md lists each effect, its size and where it is on.
 
 Modules:
 - `route`: the place's centreline; `trajectory`: smooth analytic platform motion;
