@@ -2,7 +2,7 @@
 
     python -m bench.bench_cube [--batches 1 8] [--repeats 10] [--sizes paper cpu] [--json PATH]
 
-ADC int16 frames -> calibrated complex cube (DESIGN 4) with `egovel_jax.radar.adc_to_cube`
+ADC int16 frames -> calibrated complex cube (docs/design.md §4) with `egovel_jax.radar.adc_to_cube`
 against `adc_to_cube_numpy` (the same steps written with numpy.fft), at the paper's cube size
 (256 range x 16 Doppler x 192 angle bins) and the CPU size (128 x 16 x 48), batch 1 and 8.
 Both start from the same int16 frames in host memory (the Coloradar file layout, as a reader

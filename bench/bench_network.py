@@ -16,7 +16,7 @@ widths, batch size and the cube shape the model reads), so the figures follow th
   over its time is the machine's convolution throughput, and `achieved / peak` says how much of
   it a train step uses;
 - inference: `egovel_jax.train.predict` (host cubes in, velocity and covariance out) at batch 1
-  and 32, ms per frame. DESIGN 10 asks <= 200 ms per frame for the paper network on CPU.
+  and 32, ms per frame. docs/design.md §10 asks <= 200 ms per frame for the paper network on CPU.
 
 Inputs are random complex cubes of the normalised scale; cost does not depend on content.
 """

@@ -9,7 +9,7 @@
   IMU, ground truth, truth file, the set's calib), i.e. what `make data` does per sequence.
 
 The reference is the sensor itself: the cascade radar records 5 frames/s, so `x_real_time` is
-frames/s / 5. DESIGN 10 asks >= 20 frames/s.
+frames/s / 5. docs/design.md §10 asks >= 20 frames/s.
 """
 
 from __future__ import annotations

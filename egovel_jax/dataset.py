@@ -1,4 +1,4 @@
-"""HDF5 frame datasets for CV-RDCNet training (DESIGN 6): build, splits, normalisation, batches.
+"""HDF5 frame datasets for CV-RDCNet (docs/design.md §6): build, splits, normalisation, batches.
 
 Storage choice: the raw ADC frames, int16, one frame per chunk, shuffle + lzf. The raw frame is
 half the bytes of the paper-size complex64 cube (3.1 MB vs 6.3 MB), lossless, and independent of
@@ -159,7 +159,8 @@ def build_dataset(
     """Build the training HDF5 file from Coloradar-layout sequences.
 
     Per frame: the raw ADC frame, the ground-truth radar-frame velocity at the frame stamp
-    (DESIGN 5: from the poses and base_to_cascade for real data; the simulator's exact velocity
+    (docs/design.md §5: from the poses and base_to_cascade for real data; the simulator's exact
+    velocity
     for simulated data unless `target="poses"`), the stamp and the sequence id. Normalisation
     statistics are computed on the training split only, for each of `cube_configs`. The file is
     written under a temporary name (`.<name>.<pid>.<random>.tmp`, flagged incomplete until the
@@ -379,7 +380,7 @@ def target_velocity(
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """Target radar-frame velocity at the frame stamps, which frames have it, and its source.
 
-    "poses": from the ground-truth poses (DESIGN 5), the only choice for real data; frames
+    "poses": from the ground-truth poses (docs/design.md §5), the only choice for real data; frames
     outside the poses' span or inside a pose gap are dropped (and logged), not guessed.
     "truth": the simulator's exact velocity (`sim_truth.npz`), which the 10 Hz poses cannot give
     for a 2 Hz walking bob. "auto": "truth" where the folder has it, else "poses".

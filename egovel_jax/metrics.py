@@ -1,4 +1,4 @@
-"""Velocity-error and uncertainty metrics (paper Table II, DESIGN 8), in plain NumPy.
+"""Velocity-error and uncertainty metrics (paper Table II, docs/design.md §8), in plain NumPy.
 
 All take estimates and ground truth as (N, 3) arrays in m/s (radar frame, at radar stamps);
 rows where either is not finite are left out and counted.

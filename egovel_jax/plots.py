@@ -1,4 +1,4 @@
-"""Figures of DESIGN 8 (matplotlib, Agg): velocities vs ground truth, network +-2 sigma, NEES."""
+"""Figures of docs/design.md §8 (matplotlib, Agg): velocities vs truth, network +-2 sigma, NEES."""
 
 from __future__ import annotations
 

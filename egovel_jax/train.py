@@ -1,4 +1,4 @@
-"""Training and evaluation of CV-RDCNet (DESIGN 6, paper Sec. III-A.3).
+"""Training and evaluation of CV-RDCNet (docs/design.md §6, paper Sec. III-A.3).
 
 This module is the training concern only: data sources, the optimiser, the jitted train and
 eval steps, evaluation of a split and the epoch loop with checkpoints and early stopping. What
@@ -636,7 +636,7 @@ def train(
     devices=None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train CV-RDCNet on `source`, checkpointing into `out_dir` (DESIGN 6).
+    """Train CV-RDCNet on `source`, checkpointing into `out_dir` (docs/design.md §6).
 
     Args:
         config: a preset name ("cpu", "paper") or a RunConfig. Its model input shape, where

@@ -75,7 +75,7 @@ def truth(t, scale: float = 1.0) -> Truth:
     return Truth(t=t, R=R, q=q, v_W=v, p_W=p, a_W=a, w_I=w_I)
 
 
-# The 3DM-GX5-25-like noise the filter tests simulate with and tune the filter to (DESIGN 9).
+# The 3DM-GX5-25-like noise the filter tests simulate with and tune to (docs/design.md §9).
 NOISE = dict(gyro_noise=9e-5, accel_noise=1e-3, gyro_walk=1e-5, accel_walk=1e-4)
 
 

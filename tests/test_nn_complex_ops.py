@@ -1,4 +1,4 @@
-"""Complex layers (DESIGN 6): conv vs complex numpy, batch-norm statistics, equivariances."""
+"""Complex layers (docs/design.md §6): conv vs complex numpy, batch-norm statistics, symmetry."""
 
 import jax
 import jax.numpy as jnp

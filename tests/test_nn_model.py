@@ -1,4 +1,4 @@
-"""The Complex Residual Block and CV-RDCNet (DESIGN 6): gradients, structure, equivariance."""
+"""Complex Residual Block and CV-RDCNet (docs/design.md §6): gradients, structure, equivariance."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""ADC -> cube (DESIGN 4), bin axes and virtual array (DESIGN 3), reference calibration."""
+"""ADC -> cube (docs/design.md §4), bin axes and virtual array (§3), reference calibration."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def periodic_blackman(n: int) -> np.ndarray:
 def to_int16_file(path, frame: np.ndarray) -> np.ndarray:
     """Write a complex (tx, rx, chirp, sample) frame as Coloradar int16 bytes and read it back.
 
-    Little-endian int16, I then Q, C order (tx, rx, chirp, sample, iq), DESIGN 3.
+    Little-endian int16, I then Q, C order (tx, rx, chirp, sample, iq), docs/design.md §3.
     """
     iq = np.stack([frame.real, frame.imag], axis=-1)
     scale = 30000.0 / np.abs(iq).max()  # use the int16 range well
@@ -61,7 +61,7 @@ def random_calib(rng, coupling_scale=1.0, **kw):
 
 
 def point_target_frame(r0, v, u, wf=None, ant=None, amplitude=1.0):
-    """DESIGN 3 signal of one scatterer, TDM timing: TX m of loop l at (l * 12 + m) Tc."""
+    """docs/design.md §3 signal of one scatterer, TDM timing: TX m of loop l at (l * 12 + m) Tc."""
     wf = ti_cascade_waveform() if wf is None else wf
     ant = ti_cascade_antenna() if ant is None else ant
     lam = SPEED_OF_LIGHT / wf.start_frequency
@@ -255,7 +255,7 @@ def test_phase_frequency_calibration_restores_clean_frame(tmp_path, rng):
     path = tmp_path / "phase_frequency_calib.txt"
     write_phase_frequency(path, pf)
     pf_read = read_phase_frequency(path)
-    # Inject the errors the calibration describes (the inverse of DESIGN 3's correction).
+    # Inject the errors the calibration describes (the inverse of docs/design.md §3's correction).
     ratio = (1 / 1.25) * 0.8
     n = np.arange(NS)
     error = (p / p[0, 0])[:, :, None] * np.exp(

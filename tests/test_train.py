@@ -1,4 +1,4 @@
-"""Training (DESIGN 6): data source, padded steps, overfitting, resume, early stopping, predict."""
+"""Training (docs/design.md §6): data source, padded steps, overfit, resume, early stop, predict."""
 
 import dataclasses
 import json

@@ -1,4 +1,4 @@
-"""Classical baselines: REVE-style Doppler RANSAC + least-squares ego-velocity (DESIGN 8).
+"""Classical baselines: REVE-style Doppler RANSAC + least-squares ego-velocity (docs/design.md §8).
 
 Public API: `DopplerLsqConfig`, `EgoVelocityEstimate`, `doppler_lsq`, `ransac_hypotheses` and
 the `STATUS_*` codes (see `egovel_jax.baselines.doppler_lsq`); the point clouds come from

@@ -1,4 +1,4 @@
-"""Classical instantaneous ego-velocity from one radar point cloud (REVE recipe; DESIGN 8).
+"""Classical instantaneous ego-velocity from one radar point cloud (REVE recipe; docs/design.md §8).
 
 Model (Doer and Trommer's REVE, "radar ego velocity estimator"): every static scatterer seen
 along unit direction u_i (sensor frame) with radial velocity v_r,i (receding positive, as in

@@ -1,7 +1,7 @@
 """CV-RDCNet: complex-valued layers, the model, its Cholesky covariance head and NLL loss.
 
 Pure functions live in `complex_ops`, `head` and `loss`; Flax NNX modules in `layers` and
-`model`; architecture presets in `config` (DESIGN 6, paper Sec. III-A).
+`model`; architecture presets in `config` (docs/design.md §6, paper Sec. III-A).
 """
 
 from .complex_ops import (

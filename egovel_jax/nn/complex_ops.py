@@ -1,4 +1,4 @@
-"""Pure complex-valued network operations on real parameter pairs (DESIGN 6, paper Sec. III-A).
+"""Complex-valued network operations on real parameter pairs (docs/design.md §6, paper III-A).
 
 Activations are complex arrays in NHWC layout, `(batch, doppler_bins, angle_bins, channels)`;
 every learnable quantity is real (a complex weight is the pair `w_re, w_im`), because a real loss's
@@ -143,7 +143,7 @@ def complex_conv2d(
     strides: tuple[int, int] = (1, 1),
     padding: str | tuple[str, str] = ("circular", "zero"),
 ) -> jax.Array:
-    """Complex 2-D cross-correlation from real weight pairs (paper Sec. III-A, DESIGN 6).
+    """Complex 2-D cross-correlation from real weight pairs (paper Sec. III-A, docs/design.md §6).
 
     `y = (x_r * W_r - x_i * W_i) + j (x_r * W_i + x_i * W_r)`, with `*` the real cross-correlation
     `y[n, h, w, o] = sum_{dy, dx, c} x[n, h*s_h + dy, w*s_w + dx, c] W[dy, dx, c, o]`.
@@ -270,7 +270,7 @@ def complex_batch_norm(
     eps: float = 1e-5,
     sample_weight: jax.Array | None = None,
 ) -> tuple[jax.Array, ComplexMoments]:
-    """Complex batch normalisation: whitening then 2x2 affine (DESIGN 6, Trabelsi et al. 2018).
+    """Complex batch norm: whitening then 2x2 affine (docs/design.md §6, Trabelsi et al. 2018).
 
     Training mode whitens with the batch statistics and returns the updated running statistics
     (the real/imag covariance is tracked in full, unlike a real BatchNorm applied to a complex

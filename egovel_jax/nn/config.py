@@ -1,4 +1,4 @@
-"""CV-RDCNet architecture configurations as typed, frozen dataclasses (DESIGN 6).
+"""CV-RDCNet architecture configurations as typed, frozen dataclasses (docs/design.md §6).
 
 Two presets share one architecture (3 Complex Residual Blocks, one complex conv, two strided 1x1
 heads) and differ in widths and input size:
@@ -8,7 +8,7 @@ heads) and differ in widths and input size:
   concatenation skip grows the features 256 -> 288 -> 320 -> 352), a 3x3 extractor conv to 64
   channels and 16-channel heads with stride (2, 4) (8 x 48 x 16 = 6144 magnitudes into each
   linear layer). That is 1.0e6 parameters and 1.5e9 complex multiply-adds (11.8 GFLOP) a frame,
-  sized for the 200 ms real-time budget of DESIGN 10 on a 2-core CPU (about 90 ms a frame
+  sized for the 200 ms real-time budget of docs/design.md §10 on a 2-core CPU (about 90 ms a frame
   measured with the cores to itself).
 - `cpu`: the same architecture with 8-channel CRB convs, a 16-channel extractor and 8-channel
   heads; its input shape is left open and taken from the data (the dataset's reduced cube; on a

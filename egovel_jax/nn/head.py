@@ -1,4 +1,4 @@
-"""The Cholesky covariance head: 6 real numbers -> L -> Sigma = L L^T (DESIGN 6, paper III-A.3).
+"""Cholesky covariance head: 6 reals -> L -> Sigma = L L^T (docs/design.md §6, paper III-A.3).
 
 Raw layout of the 6 numbers: `[d_x, d_y, d_z, u_yx, u_zx, u_zy]` (three diagonal, then the
 strictly-lower entries row by row).

@@ -1,4 +1,4 @@
-"""Flax NNX modules around the pure complex operations (DESIGN 6, paper Sec. III-A).
+"""Flax NNX modules around the pure complex operations (docs/design.md §6, paper Sec. III-A).
 
 Every module holds real `nnx.Param`s (complex weights as `(w_re, w_im)` pairs) and, for batch
 norm, real `nnx.BatchStat`s; the arithmetic lives in `complex_ops`. Activations are complex NHWC:
@@ -172,7 +172,7 @@ class SpatialAttention(nnx.Module):
 
 
 class ComplexResidualBlock(nnx.Module):
-    """Complex Residual Block (paper Sec. III-A, DESIGN 6).
+    """Complex Residual Block (paper Sec. III-A, docs/design.md §6).
 
     F1 = CReLU(CBN(CConv(S))); F2 = CBN(CConv(F1)); F3 = SA(CA(F2)); out = concat(S, F3), so the
     block adds `channels` complex channels to its input.

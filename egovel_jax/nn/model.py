@@ -1,6 +1,6 @@
 """CV-RDCNet: complex residual CNN on the radar cube -> velocity mean and Cholesky factor.
 
-Paper Sec. III-A, DESIGN 6. Input S (batch, R, D, A) complex: the R range bins are complex
+Paper Sec. III-A, docs/design.md §6. Input S (batch, R, D, A) complex: the R range bins are complex
 *channels* and (Doppler D, angle A) is the 2-D map, so internally the layout is NHWC =
 (batch, D, A, R). Feature extractor: `num_blocks` Complex Residual Blocks, then one complex conv.
 Heads: strided 1x1 complex conv -> |.| -> flatten -> dropout -> Linear_mu (3), and a second

@@ -1,9 +1,9 @@
-"""ADC frames to the network's complex input cube (DESIGN 4, paper Fig. 1).
+"""ADC frames to the network's complex input cube (docs/design.md §4, paper Fig. 1).
 
 Pipeline, per frame (tx, rx, chirp, sample), all complex64:
 
 1. int16 I/Q -> complex64 (raw ADC counts, no rescaling);
-2. phase/frequency calibration on raw samples (DESIGN 3):
+2. phase/frequency calibration on raw samples (docs/design.md §3):
    `x[tx, rx, :, n] *= (P[0, 0] / P[tx, rx]) exp(-j 2 pi (F[tx, rx] - F[0, 0])
    (slope / cal_slope) (cal_fs / fs) n / N)`;
 3. range window and range FFT over the N samples (N points), keep the first `range_bins` bins;
@@ -212,7 +212,7 @@ class CubePrep(NamedTuple):
     """Arrays precomputed from the calibration (a pytree; pass to the jitted functions).
 
     Attributes:
-        calibration: (tx, rx, sample) complex64, the DESIGN 3 phase/frequency correction.
+        calibration: (tx, rx, sample) complex64, the docs/design.md §3 phase/frequency correction.
         range_window: (sample,) float32.
         coupling: (tx, rx, range_bins) complex64, subtracted after the range FFT.
         doppler_window: (chirp,) float32.
@@ -234,7 +234,7 @@ class CubePrep(NamedTuple):
 
 
 def phase_frequency_correction(pf: PhaseFrequencyCalib, waveform: Waveform) -> np.ndarray:
-    """The per-sample calibration factor of DESIGN 3, exactly.
+    """The per-sample calibration factor of docs/design.md §3, exactly.
 
     `corr[tx, rx, n] = (P[0, 0] / P[tx, rx])
         * exp(-j 2 pi (F[tx, rx] - F[0, 0]) (slope / cal_slope) (cal_fs / fs) n / N)`,
@@ -496,7 +496,7 @@ def adc_to_cube(
     config: CubeConfig = CubeConfig(),
     frames_per_step: int | None = None,
 ) -> jax.Array:
-    """Batched ADC frames -> cubes S (B, range_bins, doppler, angle_bins) complex64 (DESIGN 4).
+    """Batched ADC frames -> cubes (B, range_bins, doppler, angle_bins) complex (docs/design.md §4).
 
     Args:
         adc: int16 (B, tx, rx, chirp, sample, 2) with I, Q last (the Coloradar file layout), or
