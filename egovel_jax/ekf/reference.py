@@ -141,6 +141,337 @@ def _correct(update, iterations, P, z, y, Rk, S, prior, measure):
     return dx, IKH @ P @ IKH.T + K @ Rk @ K.T
 
 
+def _hold_invalid(gyro, accel, ivalid):
+    """Zero-order hold over invalid or non-finite IMU rows."""
+    gyro_h, accel_h = gyro.copy(), accel.copy()
+    for i in range(1, gyro.shape[0]):
+        ok = ivalid[i] and np.all(np.isfinite(gyro[i])) and np.all(np.isfinite(accel[i]))
+        if not ok:
+            gyro_h[i], accel_h[i] = gyro_h[i - 1], accel_h[i - 1]
+    return gyro_h, accel_h
+
+
+def _symmetric(A):
+    return 0.5 * (A + A.T)
+
+
+_RADAR_FIELDS = {  # name -> (shape after the frame axis, dtype, fill)
+    "predicted": ((3,), np.float64, 0.0),
+    "innovation": ((3,), np.float64, 0.0),
+    "innovation_cov": ((3, 3), np.float64, 0.0),
+    "nis": ((), np.float64, 0.0),
+    "applied": ((), bool, False),
+    "gated": ((), bool, False),
+    "invalid": ((), bool, False),
+    "rejected": ((), bool, False),
+    "weight": ((3,), np.float64, 1.0),
+    "loglik": ((), np.float64, 0.0),
+    "q": ((4,), np.float64, 0.0),
+    "v": ((3,), np.float64, 0.0),
+    "p": ((3,), np.float64, 0.0),
+    "bg": ((3,), np.float64, 0.0),
+    "ba": ((3,), np.float64, 0.0),
+    "P": ((12, 12), np.float64, 0.0),
+    "velocity": ((3,), np.float64, 0.0),
+    "velocity_cov": ((3, 3), np.float64, 0.0),
+}
+
+
+class _ReferenceFilter:
+    """The filter's state and its per-step operations; the event loop drives it.
+
+    The state (nominal navigation state, P and the source state of the robust fusion) lives in
+    float64 attributes that `propagate` and `update` change in place of the Python loop.
+    """
+
+    def __init__(self, params, t, tr, gyro_h, accel_h, radar, init, kind, iterations, ukf):
+        f = np.float64
+        self.p = {k: np.asarray(v, dtype=f) for k, v in params._asdict().items()}
+        self.t, self.tr, self.gyro_h, self.accel_h = t, tr, gyro_h, accel_h
+        self.zs, self.covs, self.rvalid = radar
+        self.kind, self.iterations, self.ukf = kind, iterations, ukf
+        s = init.state
+        self.q, self.v, self.pos, self.bg, self.ba = (
+            np.asarray(x, f).copy() for x in (s.q_WI, s.v_W, s.p_W, s.b_g, s.b_a)
+        )
+        self.P = np.asarray(init.P, f).copy()
+        self.R_IR, self.p_IR = self.p["R_imu_radar"], self.p["p_imu_radar"]
+        self.alpha = self.p["network_cov_weight"]
+        # Working copies of every SourceState field (NumPy, float64 / bool), frames as a counter.
+        src = initial_source_state() if init.source is None else init.source
+        (
+            self.lam,
+            self.nis_avg,
+            self.healthy,
+            self.offset,
+            self.off_avg,
+            frames,
+            self.gross,
+            self.episode,
+            self.settled,
+        ) = (np.array(x, dtype=bool if np.asarray(x).dtype == bool else f) for x in src)
+        self.used = float(frames)
+        self.src_trace = []
+        m, n = t.size, tr.size
+        self.imu = {
+            "q": np.zeros((m, 4), f),
+            "v": np.zeros((m, 3), f),
+            "p": np.zeros((m, 3), f),
+            "bg": np.zeros((m, 3), f),
+            "ba": np.zeros((m, 3), f),
+            "Pd": np.zeros((m, 12), f),
+        }
+        self.r = {
+            k: np.full((n,) + shape, fill, dtype)
+            for k, (shape, dtype, fill) in _RADAR_FIELDS.items()
+        }
+
+    def source_now(self) -> SourceState:
+        arrays = (self.lam, self.nis_avg, self.healthy, self.offset, self.off_avg)
+        arrays += (np.asarray(self.used, np.float64), self.gross, self.episode, self.settled)
+        return SourceState(*(a.copy() for a in arrays))
+
+    def nav_state(self):
+        return self.q, self.v, self.pos, self.bg, self.ba
+
+    def record_imu(self, i):
+        o = self.imu
+        o["q"][i], o["v"][i], o["p"][i], o["bg"][i], o["ba"][i] = self.nav_state()
+        o["Pd"][i] = np.diag(self.P)
+
+    def propagate(self, i, t_from, t_to):
+        """Mechanise from t_from to t_to inside IMU interval i and propagate P (first order)."""
+        t, p, f = self.t, self.p, np.float64
+        dt = t_to - t_from
+        # Readings linearly interpolated at the step midpoint, attitude at the midpoint.
+        wgt = (0.5 * (t_from + t_to) - t[i]) / (t[i + 1] - t[i])
+        w = (1.0 - wgt) * self.gyro_h[i] + wgt * self.gyro_h[i + 1] - self.bg
+        a = (1.0 - wgt) * self.accel_h[i] + wgt * self.accel_h[i + 1] - self.ba
+        R = _quat_to_matrix(_quat_mul(self.q, _quat_exp(0.5 * w * dt)))
+        f_W = R @ a
+        acc_W = f_W - p["gravity_W"]
+        Phi = np.eye(12, dtype=f)
+        Phi[0:3, 6:9] = -R * dt
+        Phi[3:6, 0:3] = -_skew(f_W) * dt
+        Phi[3:6, 9:12] = -R * dt
+        Qd = np.zeros((12, 12), f)
+        Qd[0:3, 0:3] = R @ np.diag(p["gyro_noise_density"] ** 2) @ R.T * dt
+        Qd[3:6, 3:6] = R @ np.diag(p["accel_noise_density"] ** 2) @ R.T * dt
+        Qd[6:9, 6:9] = np.diag(p["gyro_bias_random_walk"] ** 2) * dt
+        Qd[9:12, 9:12] = np.diag(p["accel_bias_random_walk"] ** 2) * dt
+        self.P = Phi @ self.P @ Phi.T + Qd
+        q = _quat_mul(self.q, _quat_exp(w * dt))
+        self.q = q / np.linalg.norm(q)
+        self.pos = self.pos + self.v * dt + 0.5 * acc_W * dt * dt
+        self.v = self.v + acc_W * dt
+
+    def gyro_at(self, t_r):
+        """Gyro at a radar stamp: linear interpolation of the samples around it."""
+        t, m = self.t, self.t.size
+        i = min(max(int(np.searchsorted(t, t_r, side="right")) - 1, 0), m - 2)
+        wgt = min(max((t_r - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)
+        return (1.0 - wgt) * self.gyro_h[i] + wgt * self.gyro_h[i + 1]
+
+    def frame_valid(self, j):
+        """(valid, cov_ok) of radar frame j before the filter looks at it."""
+        z, cov = self.zs[j], self.covs[j]
+        in_span = self.t[0] <= self.tr[j] <= self.t[-1]
+        cov_ok = bool(np.all(np.isfinite(cov)))
+        valid = self.rvalid[j] and in_span and bool(np.all(np.isfinite(z)))
+        return valid and (cov_ok or self.alpha == 0), cov_ok
+
+    def noise(self, cov, cov_ok):
+        """(R_nom, Rk): the blended measurement covariance, then scaled by the noise scale."""
+        p, alpha = self.p, self.alpha
+        cov_use = cov if cov_ok else np.eye(3, dtype=np.float64)
+        Rk = (1 - alpha) * p["measurement_covariance"] + alpha * p["network_cov_scale"] * cov_use
+        R_nom = _symmetric(Rk)
+        D = np.diag(np.sqrt(self.lam))
+        return R_nom, D @ R_nom @ D
+
+    def adapt_axis(self, i, y, S, HPH, R_nom):
+        """Axis i's covariance matching for the noise scale, its health average with hysteresis
+        and failure offset; returns its Huber weight."""
+        p = self.p
+        g, cap, beta = p["health_rate"], p["health_nis_cap"], p["noise_adapt_rate"]
+        e_i = y[i] ** 2 / S[i, i]
+        lam_hat = (y[i] ** 2 - HPH[i, i]) / R_nom[i, i]
+        lam_hat = min(max(lam_hat, p["noise_scale_min"]), p["noise_scale_max"])
+        self.nis_avg[i] = (1 - g) * self.nis_avg[i] + g * min(e_i, cap)
+        self.lam[i] = (1 - beta) * self.lam[i] + beta * lam_hat
+        if self.healthy[i]:
+            self.off_avg[i], self.offset[i], self.episode[i] = self.nis_avg[i], y[i], 0.0
+            warm = self.used + 1 > p["health_warmup"]
+            self.healthy[i] = self.nis_avg[i] <= p["health_off"] or not warm
+        else:
+            self.judge_distrusted_axis(i, y, S)
+        return max(1.0, e_i / p["robust_threshold"])
+
+    def judge_distrusted_axis(self, i, y, S):
+        """The hysteresis of an axis that is not trusted: is it trusted again?"""
+        p, nis_avg = self.p, self.nis_avg
+        g, cap = p["health_rate"], p["health_nis_cap"]
+        e_o = (y[i] - self.offset[i]) ** 2 / S[i, i]
+        self.off_avg[i] = (1 - g) * self.off_avg[i] + g * min(e_o, cap)
+        self.episode[i] += 1.0
+        if self.episode[i] < OFFSET_FRAMES:  # the onset's mean innovation, then held
+            self.offset[i] += (y[i] - self.offset[i]) / (self.episode[i] + 1.0)
+        if self.episode[i] == OFFSET_FRAMES - 1:  # judged once, when the offset is held
+            self.settled[i] = self.offset[i] ** 2 / S[i, i] < 1.0
+        away = self.off_avg[i] > nis_avg[i]
+        clearly = self.off_avg[i] > p["health_off"] and self.off_avg[i] > 1.5 * nis_avg[i]
+        self.healthy[i] = (nis_avg[i] < p["health_on"] and (away or self.settled[i])) or clearly
+        if self.healthy[i]:  # trust returns: the average restarts at most at health_on
+            nis_avg[i] = min(nis_avg[i], p["health_on"])
+
+    def robust(self, y, S, HPH, R_nom, Rk):
+        """The robust rules on a valid, ungated frame: (Rk, S, usable axes, Huber weights)."""
+        weight = np.ones(3, np.float64)
+        for i in range(3):
+            weight[i] = self.adapt_axis(i, y, S, HPH, R_nom)
+        # No axis is used while a distrusted one is grossly off (its offset went beyond
+        # health_off in this episode; latched until the axis is trusted again).
+        for i in range(3):
+            big = self.offset[i] ** 2 / S[i, i] > self.p["health_off"]
+            self.gross[i] = (not self.healthy[i]) and (bool(self.gross[i]) or big)
+            if self.healthy[i]:
+                self.episode[i], self.settled[i] = 0.0, False
+        usable = [bool(self.healthy[i]) and not np.any(self.gross) for i in range(3)]
+        factor = np.ones(3, np.float64)
+        for i in range(3):
+            factor[i] = math.sqrt(weight[i]) * (1.0 if usable[i] else DISTRUST_SIGMA)
+        Rk = np.diag(factor) @ Rk @ np.diag(factor)
+        self.used += 1
+        return Rk, _symmetric(HPH + Rk), usable, weight
+
+    def correct(self, z, y, Rk, S, prior, measure):
+        """Apply the update's dx, reset the error (G) and return the frame's log-likelihood."""
+        dx, P = _correct(self.kind, self.iterations, self.P, z, y, Rk, S, prior, measure)
+        P = _symmetric(P)
+        G = np.eye(12, dtype=np.float64)
+        G[0:3, 0:3] += 0.5 * _skew(dx[0:3])
+        self.P = _symmetric(G @ P @ G.T)
+        q = _quat_mul(_quat_exp(dx[0:3]), self.q)
+        self.q = q / np.linalg.norm(q)
+        self.v = self.v + dx[3:6]
+        self.bg = self.bg + dx[6:9]
+        self.ba = self.ba + dx[9:12]
+        nis_w = float(y @ np.linalg.solve(S, y))
+        return -0.5 * (nis_w + np.log(np.linalg.det(S)) + 3 * math.log(2 * math.pi))
+
+    def update(self, j):
+        """Radar frame j: validity, innovation and gate, robust rules, then the correction."""
+        z, f = self.zs[j], np.float64
+        gyro_r = self.gyro_at(self.tr[j])
+        valid, cov_ok = self.frame_valid(j)
+
+        def measure(dx):
+            return _measure(self.q, self.v, self.bg, gyro_r, self.R_IR, self.p_IR, dx)
+
+        try:
+            prior = _prior(self.kind, self.ukf, self.P, measure)
+        except np.linalg.LinAlgError:  # the unscented update needs a Cholesky factor of P
+            prior, valid = _prior("ekf", self.ukf, self.P, measure), False
+        zhat, _, HPH, _ = prior
+        R_nom, Rk = self.noise(self.covs[j], cov_ok)
+        S = _symmetric(HPH + Rk)
+        try:
+            np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            valid = False
+        y = z - zhat if valid else np.zeros(3, f)
+        nis = float(y @ np.linalg.solve(S, y)) if valid else 0.0
+        gated = valid and nis > self.p["gate_threshold"]
+        weight, use, usable = np.ones(3, f), valid and not gated, [False, False, False]
+        if use:
+            Rk, S, usable, weight = self.robust(y, S, HPH, R_nom, Rk)
+        applied = use and any(usable)
+        r = self.r
+        if applied:
+            r["loglik"][j] = self.correct(z, y, Rk, S, prior, measure)
+        r["rejected"][j], r["weight"][j] = use and not any(usable), weight
+        self.src_trace.append(self.source_now())
+        r["predicted"][j], r["innovation"][j], r["innovation_cov"][j] = zhat, y, S
+        r["nis"][j], r["applied"][j], r["gated"][j], r["invalid"][j] = (
+            nis,
+            applied,
+            gated,
+            not valid,
+        )
+        self.record_radar(j, gyro_r)
+
+    def record_radar(self, j, gyro_r):
+        """The post-update state of frame j and the velocity it implies, with its covariance."""
+        r, R_IR, p_IR = self.r, self.R_IR, self.p_IR
+        r["q"][j], r["v"][j], r["p"][j], r["bg"][j], r["ba"][j] = self.nav_state()
+        r["P"][j] = self.P
+        R = _quat_to_matrix(self.q)
+        r["velocity"][j] = R_IR.T @ (R.T @ self.v + np.cross(gyro_r - self.bg, p_IR))
+        H_post = measurement_jacobian_closed_form(R, self.v, R_IR, p_IR)
+        r["velocity_cov"][j] = H_post @ self.P @ H_post.T
+
+    def outputs(self) -> FilterOutputs:
+        o, r, f = self.imu, self.r, np.float64
+        trace = self.src_trace
+        source = SourceState(
+            *(
+                np.stack([getattr(s, name) for s in trace])
+                if trace
+                else np.zeros((0,) + np.shape(x0), np.asarray(x0).dtype)
+                for name, x0 in self.source_now()._asdict().items()
+            )
+        )
+        return FilterOutputs(
+            imu_state=NavState(o["q"], o["v"], o["p"], o["bg"], o["ba"]),
+            imu_P_diag=o["Pd"],
+            radar_predicted=r["predicted"],
+            radar_innovation=r["innovation"],
+            radar_innovation_cov=r["innovation_cov"],
+            radar_nis=r["nis"],
+            radar_applied=r["applied"],
+            radar_gated=r["gated"],
+            radar_invalid=r["invalid"],
+            radar_rejected=r["rejected"],
+            radar_robust_weight=r["weight"],
+            radar_source=source,
+            radar_log_likelihood=r["loglik"],
+            radar_state=NavState(r["q"], r["v"], r["p"], r["bg"], r["ba"]),
+            radar_P=r["P"],
+            radar_velocity=r["velocity"],
+            radar_velocity_cov=r["velocity_cov"],
+            log_likelihood=np.asarray(r["loglik"].sum(), f),
+            final=FilterInit(NavState(*self.nav_state()), self.P, self.source_now()),
+        )
+
+
+def _event_loop(filt: _ReferenceFilter):
+    """Propagate between IMU samples, split at radar stamps, updating at each stamp.
+
+    Radar stamps are clamped into the IMU span (out-of-span frames are invalid).
+    """
+    t, tr = filt.t, filt.tr
+    m, n = t.size, tr.size
+    trc = np.clip(tr, t[0], t[-1])
+    filt.record_imu(0)
+    j = 0
+    t_cur = t[0]
+    while j < n and trc[j] <= t[0]:
+        filt.update(j)
+        j += 1
+    for i in range(m - 1):
+        while j < n and trc[j] < t[i + 1]:
+            filt.propagate(i, t_cur, trc[j])
+            t_cur = trc[j]
+            filt.update(j)
+            j += 1
+        filt.propagate(i, t_cur, t[i + 1])
+        t_cur = t[i + 1]
+        filt.record_imu(i + 1)
+        while j < n and trc[j] <= t[i + 1]:
+            filt.update(j)
+            j += 1
+
+
 def run_filter_reference(
     params: FilterParams,
     imu_timestamps,
@@ -164,272 +495,21 @@ def run_filter_reference(
 
     Returns a `FilterOutputs` of float64 NumPy arrays with the same meaning as `run_filter`'s.
     """
-    kind, ukf = update, (ukf_alpha, ukf_beta, ukf_kappa)  # `update` is the frame's function below
     f = np.dtype(np.float64)
-    p = {k: np.asarray(v, dtype=f) for k, v in params._asdict().items()}
     t = np.asarray(imu_timestamps, dtype=np.float64)
-    tr = np.asarray(radar_timestamps, dtype=np.float64)
     gyro = np.asarray(gyro, dtype=f)
     accel = np.asarray(accel, dtype=f)
-    zs = np.asarray(radar_velocity, dtype=f)
-    covs = np.asarray(radar_covariance, dtype=f)
-    rvalid = np.asarray(radar_valid, dtype=bool)
-    m, n = t.size, tr.size
-    ivalid = np.ones(m, bool) if imu_valid is None else np.asarray(imu_valid, dtype=bool)
-
-    # Zero-order hold over invalid or non-finite IMU rows.
-    gyro_h, accel_h = gyro.copy(), accel.copy()
-    for i in range(1, m):
-        ok = ivalid[i] and np.all(np.isfinite(gyro[i])) and np.all(np.isfinite(accel[i]))
-        if not ok:
-            gyro_h[i], accel_h[i] = gyro_h[i - 1], accel_h[i - 1]
-
-    s = init.state
-    q = np.asarray(s.q_WI, f).copy()
-    v = np.asarray(s.v_W, f).copy()
-    pos = np.asarray(s.p_W, f).copy()
-    bg = np.asarray(s.b_g, f).copy()
-    ba = np.asarray(s.b_a, f).copy()
-    P = np.asarray(init.P, f).copy()
-    R_IR, p_IR, g_W = p["R_imu_radar"], p["p_imu_radar"], p["gravity_W"]
-    Qc_g, Qc_a = p["gyro_noise_density"] ** 2, p["accel_noise_density"] ** 2
-    Qc_bg, Qc_ba = p["gyro_bias_random_walk"] ** 2, p["accel_bias_random_walk"] ** 2
-    alpha = p["network_cov_weight"]
-    # The source state (robust fusion): noise scale, NIS average, health.
-    src = init.source
-
-    # Working copies of every SourceState field (NumPy, float64 / bool), frames as a counter.
-    src = initial_source_state() if init.source is None else init.source
-    lam, nis_avg, healthy, offset, off_avg, frames, gross, episode, settled = (
-        np.array(x, dtype=bool if np.asarray(x).dtype == bool else f) for x in src
+    ivalid = np.ones(t.size, bool) if imu_valid is None else np.asarray(imu_valid, dtype=bool)
+    gyro_h, accel_h = _hold_invalid(gyro, accel, ivalid)
+    radar = (
+        np.asarray(radar_velocity, dtype=f),
+        np.asarray(radar_covariance, dtype=f),
+        np.asarray(radar_valid, dtype=bool),
     )
-    used = [float(frames)]
-    src_trace = []
-
-    def source_now() -> SourceState:
-        arrays = (lam, nis_avg, healthy, offset, off_avg, np.asarray(used[0], f), gross)
-        return SourceState(*(a.copy() for a in arrays + (episode, settled)))
-
-    out_q = np.zeros((m, 4), f)
-    out_v = np.zeros((m, 3), f)
-    out_p = np.zeros((m, 3), f)
-    out_bg = np.zeros((m, 3), f)
-    out_ba = np.zeros((m, 3), f)
-    out_Pd = np.zeros((m, 12), f)
-    r = {
-        "predicted": np.zeros((n, 3), f),
-        "innovation": np.zeros((n, 3), f),
-        "innovation_cov": np.zeros((n, 3, 3), f),
-        "nis": np.zeros(n, f),
-        "applied": np.zeros(n, bool),
-        "gated": np.zeros(n, bool),
-        "invalid": np.zeros(n, bool),
-        "rejected": np.zeros(n, bool),
-        "weight": np.ones((n, 3), f),
-        "loglik": np.zeros(n, f),
-        "q": np.zeros((n, 4), f),
-        "v": np.zeros((n, 3), f),
-        "p": np.zeros((n, 3), f),
-        "bg": np.zeros((n, 3), f),
-        "ba": np.zeros((n, 3), f),
-        "P": np.zeros((n, 12, 12), f),
-        "velocity": np.zeros((n, 3), f),
-        "velocity_cov": np.zeros((n, 3, 3), f),
-    }
-
-    def record_imu(i):
-        out_q[i], out_v[i], out_p[i], out_bg[i], out_ba[i] = q, v, pos, bg, ba
-        out_Pd[i] = np.diag(P)
-
-    def propagate(i, t_from, t_to):
-        nonlocal q, v, pos, P
-        dt = t_to - t_from
-        # Readings linearly interpolated at the step midpoint, attitude at the midpoint.
-        wgt = (0.5 * (t_from + t_to) - t[i]) / (t[i + 1] - t[i])
-        w = (1.0 - wgt) * gyro_h[i] + wgt * gyro_h[i + 1] - bg
-        a = (1.0 - wgt) * accel_h[i] + wgt * accel_h[i + 1] - ba
-        R = _quat_to_matrix(_quat_mul(q, _quat_exp(0.5 * w * dt)))
-        f_W = R @ a
-        acc_W = f_W - g_W
-        Phi = np.eye(12, dtype=f)
-        Phi[0:3, 6:9] = -R * dt
-        Phi[3:6, 0:3] = -_skew(f_W) * dt
-        Phi[3:6, 9:12] = -R * dt
-        Qd = np.zeros((12, 12), f)
-        Qd[0:3, 0:3] = R @ np.diag(Qc_g) @ R.T * dt
-        Qd[3:6, 3:6] = R @ np.diag(Qc_a) @ R.T * dt
-        Qd[6:9, 6:9] = np.diag(Qc_bg) * dt
-        Qd[9:12, 9:12] = np.diag(Qc_ba) * dt
-        P = Phi @ P @ Phi.T + Qd
-        q = _quat_mul(q, _quat_exp(w * dt))
-        q = q / np.linalg.norm(q)
-        pos = pos + v * dt + 0.5 * acc_W * dt * dt
-        v = v + acc_W * dt
-
-    def h(gyro_r):
-        R = _quat_to_matrix(q)
-        return R_IR.T @ (R.T @ v + np.cross(gyro_r - bg, p_IR))
-
-    def update(j):
-        nonlocal q, v, bg, ba, P
-        # Gyro at the radar stamp: linear interpolation of the samples around it.
-        i = min(max(int(np.searchsorted(t, tr[j], side="right")) - 1, 0), m - 2)
-        wgt = min(max((tr[j] - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)
-        gyro_r = (1.0 - wgt) * gyro_h[i] + wgt * gyro_h[i + 1]
-        z, cov = zs[j], covs[j]
-        in_span = t[0] <= tr[j] <= t[-1]
-        cov_ok = bool(np.all(np.isfinite(cov)))
-        valid = rvalid[j] and in_span and bool(np.all(np.isfinite(z)))
-        valid = valid and (cov_ok or alpha == 0)
-
-        def measure(dx):
-            return _measure(q, v, bg, gyro_r, R_IR, p_IR, dx)
-
-        try:
-            prior = _prior(kind, ukf, P, measure)
-        except np.linalg.LinAlgError:  # the unscented update needs a Cholesky factor of P
-            prior, valid = _prior("ekf", ukf, P, measure), False
-        zhat, _, HPH, _ = prior
-        cov_use = cov if cov_ok else np.eye(3, dtype=f)
-        Rk = (1 - alpha) * p["measurement_covariance"] + alpha * p["network_cov_scale"] * cov_use
-        R_nom = 0.5 * (Rk + Rk.T)
-        D = np.diag(np.sqrt(lam))
-        Rk = D @ R_nom @ D
-        S = HPH + Rk
-        S = 0.5 * (S + S.T)
-        try:
-            np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            valid = False
-        y = z - zhat if valid else np.zeros(3, f)
-        nis = float(y @ np.linalg.solve(S, y)) if valid else 0.0
-        gated = valid and nis > p["gate_threshold"]
-        weight = np.ones(3, f)
-        use = valid and not gated
-        usable = [False, False, False]
-        if use:
-            # Per axis: covariance matching for the noise scale, the health average with
-            # hysteresis and the failure offset, then the Huber weight.
-            g, cap, beta = p["health_rate"], p["health_nis_cap"], p["noise_adapt_rate"]
-            factor = np.ones(3, f)
-            for i in range(3):
-                e_i = y[i] ** 2 / S[i, i]
-                lam_hat = (y[i] ** 2 - HPH[i, i]) / R_nom[i, i]
-                lam_hat = min(max(lam_hat, p["noise_scale_min"]), p["noise_scale_max"])
-                nis_avg[i] = (1 - g) * nis_avg[i] + g * min(e_i, cap)
-                lam[i] = (1 - beta) * lam[i] + beta * lam_hat
-                if healthy[i]:
-                    off_avg[i], offset[i], episode[i] = nis_avg[i], y[i], 0.0
-                    warm = used[0] + 1 > p["health_warmup"]
-                    healthy[i] = nis_avg[i] <= p["health_off"] or not warm
-                else:
-                    e_o = (y[i] - offset[i]) ** 2 / S[i, i]
-                    off_avg[i] = (1 - g) * off_avg[i] + g * min(e_o, cap)
-                    episode[i] += 1.0
-                    if episode[i] < OFFSET_FRAMES:  # the onset's mean innovation, then held
-                        offset[i] += (y[i] - offset[i]) / (episode[i] + 1.0)
-                    if episode[i] == OFFSET_FRAMES - 1:  # judged once, when the offset is held
-                        settled[i] = offset[i] ** 2 / S[i, i] < 1.0
-                    away = off_avg[i] > nis_avg[i]
-                    clearly = off_avg[i] > p["health_off"] and off_avg[i] > 1.5 * nis_avg[i]
-                    healthy[i] = (nis_avg[i] < p["health_on"] and (away or settled[i])) or clearly
-                    if healthy[i]:  # trust returns: the average restarts at most at health_on
-                        nis_avg[i] = min(nis_avg[i], p["health_on"])
-                weight[i] = max(1.0, e_i / p["robust_threshold"])
-            # No axis is used while a distrusted one is grossly off (its offset went beyond
-            # health_off in this episode; latched until the axis is trusted again).
-            for i in range(3):
-                big = offset[i] ** 2 / S[i, i] > p["health_off"]
-                gross[i] = (not healthy[i]) and (bool(gross[i]) or big)
-                if healthy[i]:
-                    episode[i], settled[i] = 0.0, False
-            usable = [bool(healthy[i]) and not np.any(gross) for i in range(3)]
-            for i in range(3):
-                factor[i] = math.sqrt(weight[i]) * (1.0 if usable[i] else DISTRUST_SIGMA)
-            Rk = np.diag(factor) @ Rk @ np.diag(factor)
-            used[0] += 1
-            S = HPH + Rk
-            S = 0.5 * (S + S.T)
-        rejected = use and not any(usable)
-        applied = use and any(usable)
-        if applied:
-            dx, P = _correct(kind, iekf_iterations, P, z, y, Rk, S, prior, measure)
-            P = 0.5 * (P + P.T)
-            G = np.eye(12, dtype=f)
-            G[0:3, 0:3] += 0.5 * _skew(dx[0:3])
-            P = G @ P @ G.T
-            P = 0.5 * (P + P.T)
-            q = _quat_mul(_quat_exp(dx[0:3]), q)
-            q = q / np.linalg.norm(q)
-            v = v + dx[3:6]
-            bg = bg + dx[6:9]
-            ba = ba + dx[9:12]
-            nis_w = float(y @ np.linalg.solve(S, y))
-            r["loglik"][j] = -0.5 * (nis_w + np.log(np.linalg.det(S)) + 3 * math.log(2 * math.pi))
-        r["rejected"][j], r["weight"][j] = rejected, weight
-        src_trace.append(source_now())
-        r["predicted"][j], r["innovation"][j], r["innovation_cov"][j] = zhat, y, S
-        r["nis"][j], r["applied"][j], r["gated"][j], r["invalid"][j] = (
-            nis,
-            applied,
-            gated,
-            not valid,
-        )
-        r["q"][j], r["v"][j], r["p"][j], r["bg"][j], r["ba"][j], r["P"][j] = q, v, pos, bg, ba, P
-        r["velocity"][j] = h(gyro_r)
-        H_post = measurement_jacobian_closed_form(_quat_to_matrix(q), v, R_IR, p_IR)
-        r["velocity_cov"][j] = H_post @ P @ H_post.T
-
-    # Event loop. Radar stamps are clamped into the IMU span (out-of-span frames are invalid).
-    trc = np.clip(tr, t[0], t[-1])
-    record_imu(0)
-    j = 0
-    t_cur = t[0]
-    while j < n and trc[j] <= t[0]:
-        update(j)
-        j += 1
-    for i in range(m - 1):
-        while j < n and trc[j] < t[i + 1]:
-            propagate(i, t_cur, trc[j])
-            t_cur = trc[j]
-            update(j)
-            j += 1
-        propagate(i, t_cur, t[i + 1])
-        t_cur = t[i + 1]
-        record_imu(i + 1)
-        while j < n and trc[j] <= t[i + 1]:
-            update(j)
-            j += 1
-
-    return FilterOutputs(
-        imu_state=NavState(out_q, out_v, out_p, out_bg, out_ba),
-        imu_P_diag=out_Pd,
-        radar_predicted=r["predicted"],
-        radar_innovation=r["innovation"],
-        radar_innovation_cov=r["innovation_cov"],
-        radar_nis=r["nis"],
-        radar_applied=r["applied"],
-        radar_gated=r["gated"],
-        radar_invalid=r["invalid"],
-        radar_rejected=r["rejected"],
-        radar_robust_weight=r["weight"],
-        radar_source=SourceState(
-            *(
-                np.stack([getattr(t, name) for t in src_trace])
-                if src_trace
-                else np.zeros((0,) + np.shape(x0), np.asarray(x0).dtype)
-                for name, x0 in source_now()._asdict().items()
-            )
-        ),
-        radar_log_likelihood=r["loglik"],
-        radar_state=NavState(r["q"], r["v"], r["p"], r["bg"], r["ba"]),
-        radar_P=r["P"],
-        radar_velocity=r["velocity"],
-        radar_velocity_cov=r["velocity_cov"],
-        log_likelihood=np.asarray(r["loglik"].sum(), f),
-        final=FilterInit(
-            NavState(q, v, pos, bg, ba),
-            P,
-            source_now(),
-        ),
+    tr = np.asarray(radar_timestamps, dtype=np.float64)
+    ukf = (ukf_alpha, ukf_beta, ukf_kappa)
+    filt = _ReferenceFilter(
+        params, t, tr, gyro_h, accel_h, radar, init, update, iekf_iterations, ukf
     )
+    _event_loop(filt)
+    return filt.outputs()
