@@ -283,6 +283,32 @@ def test_cfar_threshold_matches_classical_closed_forms():
     assert alpha_k == pytest.approx(stats.f.isf(pfa, 384, 2 * n * 192), rel=1e-9)
 
 
+def _os_alpha_by_bisection(cfar, k_eff, range_window, doppler_window):
+    """The OS threshold as it was solved before Brent's method: 60 bisections in log alpha."""
+    from egovel_jax.radar.cfar import _os_quantiles, _os_rank, effective_training_cells
+
+    n = cfar.training_offsets().shape[0]
+    n_eff = effective_training_cells(cfar, range_window, doppler_window)
+    z = _os_quantiles(k_eff, max(1.0, _os_rank(cfar, n) * n_eff / n), n_eff)
+    pfa, lo, hi = cfar.false_alarm_rate, 1e-3, 1.0
+    while np.mean(stats.gamma.sf(hi * z, k_eff)) > pfa:
+        hi *= 2.0
+    for _ in range(60):
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if np.mean(stats.gamma.sf(mid * z, k_eff)) > pfa else (lo, mid)
+    return hi
+
+
+@pytest.mark.parametrize("pfa", [1e-2, 1e-3, 1e-6])
+@pytest.mark.parametrize("k_eff", [1.0, 7.3, 192.0])
+def test_os_threshold_from_brentq_equals_the_bisection(pfa, k_eff):
+    cfar = CfarConfig(kind="os", false_alarm_rate=pfa)
+    hann, blackman = np.hanning(66)[1:-1], np.blackman(18)[1:-1]
+    alpha, _ = cfar_threshold_scale(cfar, k_eff, hann, blackman)
+    expected = _os_alpha_by_bisection(cfar, k_eff, hann, blackman)
+    assert alpha == pytest.approx(expected, rel=1e-10)
+
+
 @pytest.mark.parametrize("kind", ["ca", "os"])
 def test_cfar_false_alarm_rate_on_noise_is_the_design_rate(kind):
     pfa = 1e-2

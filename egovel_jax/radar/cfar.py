@@ -7,12 +7,13 @@ and unequal channel gains (NumPy/SciPy, once per config); and the JAX tests and 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import stats
+from scipy import optimize, stats
 
 CFAR_KINDS = ("ca", "os")
 
@@ -137,7 +138,7 @@ def cfar_threshold_scale(
       independent cells this is the classical `N (Pfa^(-1/N) - 1)`.
     - OS: Z = k-th smallest; `Pfa(alpha) = E_q[Gamma_K.sf(alpha Gamma_K.ppf(q))]`,
       q ~ Beta(k', N_eff - k' + 1) with k' = k N_eff / N (the order statistic of N correlated
-      cells spreads like that of N_eff independent ones); solved for alpha by bisection.
+      cells spreads like that of N_eff independent ones); solved for alpha with Brent's method.
 
     Returns:
         (alpha, noise_scale): noise_scale turns Z into the noise mean K theta (1 for CA,
@@ -156,19 +157,25 @@ def cfar_threshold_scale(
     def false_alarm(alpha):
         return float(np.mean(stats.gamma.sf(alpha * z, k_eff)))
 
+    noise_scale = k_eff / stats.gamma.ppf(rank / (n + 1.0), k_eff)
+    return _solve_false_alarm(false_alarm, pfa), float(noise_scale)
+
+
+def _solve_false_alarm(false_alarm, pfa: float) -> float:
+    """The alpha with `false_alarm(alpha) = pfa`, for a false-alarm rate falling in alpha.
+
+    The bracket [1e-3, hi] doubles hi until the rate is below `pfa`; the root is found in
+    log alpha (alpha spans decades across K and Pfa) to a relative 1e-12.
+    """
     lo, hi = 1e-3, 1.0
     while false_alarm(hi) > pfa:
         hi *= 2.0
         if hi > 1e8:
             raise ValueError(f"CfarConfig: no threshold reaches false_alarm_rate {pfa}")
-    for _ in range(60):  # bisection in log alpha
-        mid = np.sqrt(lo * hi)
-        if false_alarm(mid) > pfa:
-            lo = mid
-        else:
-            hi = mid
-    noise_scale = k_eff / stats.gamma.ppf(rank / (n + 1.0), k_eff)
-    return float(hi), float(noise_scale)
+    log_alpha = optimize.brentq(
+        lambda u: false_alarm(math.exp(u)) - pfa, math.log(lo), math.log(hi), xtol=1e-12
+    )
+    return math.exp(log_alpha)
 
 
 # ---------------------------------------------------------------------------------------------
