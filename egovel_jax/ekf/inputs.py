@@ -190,6 +190,84 @@ class _Schedule(NamedTuple):
     steps: int  # the real (sub-)steps, S = sum of the radar intervals' slot counts
 
 
+def _chunk_steps(used: np.ndarray, steps_per_interval: int | None, chunk_steps: int | None) -> int:
+    """K: `steps_per_interval` (checked against the longest radar interval), `chunk_steps`, or
+    the modelled-cost choice of `_chunk_length`."""
+    longest = int(used.max())
+    if steps_per_interval is not None and chunk_steps is not None:
+        raise ValueError(
+            "steps_per_interval, chunk_steps: expected at most one of them, found both "
+            f"({steps_per_interval}, {chunk_steps})"
+        )
+    if steps_per_interval is not None:
+        k = _positive_int("steps_per_interval", steps_per_interval)
+        if k < longest:
+            raise ValueError(
+                f"steps_per_interval: expected at least {longest} (the most IMU steps between "
+                f"two radar frames, plus one), found {k}; pass chunk_steps={k} instead to "
+                "split the longer intervals into chunks of that length"
+            )
+        return k
+    if chunk_steps is not None:
+        return _positive_int("chunk_steps", chunk_steps)
+    return _chunk_length(used)
+
+
+class _Slots(NamedTuple):
+    """The S slots of the radar intervals in time order (before the cut into chunks)."""
+
+    interval_of: np.ndarray  # (S,) the radar interval of each slot
+    pos: np.ndarray  # (S,) the slot's position within its radar interval
+    last: np.ndarray  # (S,) bool, the slot closes its radar interval
+    idx_end: np.ndarray  # (S,) the IMU stamp an inner slot ends at
+    seg: np.ndarray  # (S,) i such that the slot lies in [t_i, t_i+1]
+    weight: np.ndarray  # (S,) interpolation weight of sample i+1 at the slot's midpoint
+    dt: np.ndarray  # (S,) slot length in seconds
+
+
+def _time_ordered_slots(t_imu, start, end, lo, used) -> _Slots:
+    """Slot p of radar interval j starts at b_j (p = 0) or at IMU stamp lo_j + p - 1, and ends
+    at IMU stamp lo_j + p, except the last, which ends at b_j+1."""
+    m = t_imu.size
+    interval_of = np.repeat(np.arange(used.size), used)
+    first = np.cumsum(used) - used
+    pos = np.arange(int(used.sum())) - first[interval_of]
+    last = pos == used[interval_of] - 1
+    lo_s = lo[interval_of]
+    idx_start = np.clip(lo_s - 1 + pos, 0, m - 1)
+    idx_end = np.clip(lo_s + pos, 0, m - 1)
+    t_start = np.where(pos == 0, start[interval_of], t_imu[idx_start])
+    t_end = np.where(last, end[interval_of], t_imu[idx_end])
+    # The reading of a slot: linear interpolation at its midpoint within [t_i, t_i+1].
+    seg = np.clip(idx_start, 0, m - 2)
+    mid = 0.5 * (t_start + t_end)
+    weight = np.clip((mid - t_imu[seg]) / (t_imu[seg + 1] - t_imu[seg]), 0.0, 1.0)
+    return _Slots(interval_of, pos, last, idx_end, seg, weight, t_end - t_start)
+
+
+def _imu_slot(t_imu, end, slots: _Slots, flat) -> np.ndarray:
+    """Which slot ends at each IMU stamp (flat index + 1; 0 is the initial state).
+
+    Inner stamps end a non-last slot; a stamp equal to a radar interval's bound ends that
+    interval's last slot. Where several slots end at the same stamp (a radar frame on an IMU
+    stamp, or duplicated radar stamps) the earliest wins, so the recorded state precedes the
+    update(s) at that stamp. A chunk boundary inside a radar interval closes with no update, so
+    the state there is the same either way.
+    """
+    m = t_imu.size
+    bound_hit = np.searchsorted(t_imu, end, side="left")
+    hit = (bound_hit < m) & (t_imu[np.minimum(bound_hit, m - 1)] == end)
+    ends_at = np.where(slots.last, bound_hit[slots.interval_of], slots.idx_end)
+    ends = ~slots.last | hit[slots.interval_of]
+    stamp, first_slot = np.unique(ends_at[ends], return_index=True)  # slots are time-ordered
+    imu_slot = np.full(m, -1, dtype=np.int64)
+    imu_slot[stamp] = 1 + flat[ends][first_slot]  # flat slot index, 0 = the initial state
+    imu_slot[0] = 0
+    if np.any(imu_slot < 0):  # every stamp is inner or a bound, so this is a bug guard
+        raise RuntimeError("internal error: IMU stamps without a slot in the step schedule")
+    return imu_slot.astype(np.int32)
+
+
 def _build_schedule(
     t_imu: np.ndarray,
     t_radar: np.ndarray,
@@ -211,73 +289,24 @@ def _build_schedule(
     lo = np.searchsorted(t_imu, start, side="right")
     hi = np.searchsorted(t_imu, end, side="left")
     used = np.maximum(hi - lo, 0) + 1  # slots: one per inner stamp plus the closing one
-    longest = int(used.max())
-    if steps_per_interval is not None and chunk_steps is not None:
-        raise ValueError(
-            "steps_per_interval, chunk_steps: expected at most one of them, found both "
-            f"({steps_per_interval}, {chunk_steps})"
-        )
-    if steps_per_interval is not None:
-        k = _positive_int("steps_per_interval", steps_per_interval)
-        if k < longest:
-            raise ValueError(
-                f"steps_per_interval: expected at least {longest} (the most IMU steps between "
-                f"two radar frames, plus one), found {k}; pass chunk_steps={k} instead to "
-                "split the longer intervals into chunks of that length"
-            )
-    elif chunk_steps is not None:
-        k = _positive_int("chunk_steps", chunk_steps)
-    else:
-        k = _chunk_length(used)
-
-    # The S slots in time order. Slot p of radar interval j starts at b_j (p = 0) or at IMU
-    # stamp lo_j + p - 1, and ends at IMU stamp lo_j + p, except the last, which ends at b_j+1.
-    interval_of = np.repeat(np.arange(n + 1), used)
-    first = np.cumsum(used) - used
-    s = int(used.sum())
-    pos = np.arange(s) - first[interval_of]
-    last = pos == used[interval_of] - 1
-    lo_s = lo[interval_of]
-    idx_start = np.clip(lo_s - 1 + pos, 0, m - 1)
-    idx_end = np.clip(lo_s + pos, 0, m - 1)
-    t_start = np.where(pos == 0, start[interval_of], t_imu[idx_start])
-    t_end = np.where(last, end[interval_of], t_imu[idx_end])
-    # The reading of a slot: linear interpolation at its midpoint within [t_i, t_i+1].
-    seg = np.clip(idx_start, 0, m - 2)
-    mid = 0.5 * (t_start + t_end)
-    weight = np.clip((mid - t_imu[seg]) / (t_imu[seg + 1] - t_imu[seg]), 0.0, 1.0)
+    k = _chunk_steps(used, steps_per_interval, chunk_steps)
+    slots = _time_ordered_slots(t_imu, start, end, lo, used)
 
     # Chunks: radar interval j becomes ceil(used_j / K) consecutive intervals of the schedule.
     n_chunks = -(-used // k)
     chunk0 = np.cumsum(n_chunks) - n_chunks  # the first chunk of each radar interval
     num_intervals = int(n_chunks.sum())
-    flat = (chunk0[interval_of] + pos // k) * k + pos % k  # index into the (J, K) grid
+    pos = slots.pos
+    flat = (chunk0[slots.interval_of] + pos // k) * k + pos % k  # index into the (J, K) grid
     grid_idx = np.zeros(num_intervals * k, dtype=np.int32)
     grid_w = np.zeros(num_intervals * k)
     grid_dt = np.zeros(num_intervals * k)
-    grid_idx[flat] = seg
-    grid_w[flat] = weight
-    grid_dt[flat] = t_end - t_start
+    grid_idx[flat] = slots.seg
+    grid_w[flat] = slots.weight
+    grid_dt[flat] = slots.dt
     closing = chunk0 + n_chunks - 1  # the chunk that closes each radar interval
     interval_frame = np.full(num_intervals, -1, dtype=np.int32)
     interval_frame[closing[:n]] = np.arange(n)
-    frame_interval = closing[:n].astype(np.int32)
-
-    # Which slot ends at each IMU stamp. Inner stamps end a non-last slot; a stamp equal to a
-    # radar interval's bound ends that interval's last slot. Where several slots end at the same
-    # stamp (a radar frame on an IMU stamp, or duplicated radar stamps) the earliest wins, so
-    # the recorded state precedes the update(s) at that stamp. A chunk boundary inside a radar
-    # interval closes with no update, so the state there is the same either way.
-    bound_hit = np.searchsorted(t_imu, end, side="left")
-    hit = (bound_hit < m) & (t_imu[np.minimum(bound_hit, m - 1)] == end)
-    ends_at = np.where(last, bound_hit[interval_of], idx_end)
-    ends = ~last | hit[interval_of]
-    stamp, first_slot = np.unique(ends_at[ends], return_index=True)  # slots are time-ordered
-    imu_slot = np.full(m, -1, dtype=np.int64)
-    imu_slot[stamp] = 1 + flat[ends][first_slot]  # flat slot index, 0 = the initial state
-    imu_slot[0] = 0
-    if np.any(imu_slot < 0):  # every stamp is inner or a bound, so this is a bug guard
-        raise RuntimeError("internal error: IMU stamps without a slot in the step schedule")
 
     # Gyro at the radar stamp: linear interpolation between the samples around it.
     i = np.clip(np.searchsorted(t_imu, t_radar, side="right") - 1, 0, m - 2)
@@ -286,13 +315,13 @@ def _build_schedule(
         slot_imu_index=grid_idx.reshape(num_intervals, k),
         slot_imu_weight=grid_w.reshape(num_intervals, k),
         slot_dt=grid_dt.reshape(num_intervals, k),
-        imu_slot=imu_slot.astype(np.int32),
+        imu_slot=_imu_slot(t_imu, end, slots, flat),
         radar_imu_index=i.astype(np.int32),
         radar_imu_weight=w,
         interval_frame=interval_frame,
-        frame_interval=frame_interval,
+        frame_interval=closing[:n].astype(np.int32),
         radar_interval_steps=used,
-        steps=s,
+        steps=int(used.sum()),
     )
 
 
@@ -300,6 +329,178 @@ def _positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name}: expected a positive integer, found {value!r}")
     return int(value)
+
+
+def _check_imu_stamps(imu_timestamps) -> tuple[np.ndarray, np.ndarray]:
+    """(t_imu, steps): float64 stamps, at least two, finite and strictly increasing."""
+    t_imu = _as_float_array("imu_timestamps", imu_timestamps, (), None)
+    m = t_imu.size
+    if m < 2:
+        raise ValueError(f"imu_timestamps: expected at least 2 samples, found {m}")
+    if not np.all(np.isfinite(t_imu)):
+        bad = int(np.nonzero(~np.isfinite(t_imu))[0][0])
+        raise ValueError(f"imu_timestamps: expected finite stamps, found {t_imu[bad]} at {bad}")
+    steps = np.diff(t_imu)
+    if np.any(steps <= 0):
+        bad = int(np.nonzero(steps <= 0)[0][0])
+        raise ValueError(
+            "imu_timestamps: expected strictly increasing stamps, found "
+            f"{t_imu[bad]!r} then {t_imu[bad + 1]!r} at index {bad + 1}"
+        )
+    return t_imu, steps
+
+
+def _check_imu_readings(gyro, accel, imu_valid, m: int):
+    """(gyro, accel, valid): checked shapes, invalid or non-finite rows held (logged)."""
+    gyro = _as_float_array("gyro", gyro, (3,), m).copy()
+    accel = _as_float_array("accel", accel, (3,), m).copy()
+    valid_imu = _mask("imu_valid", imu_valid, m)
+    valid_imu &= np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1)
+    if not valid_imu[0]:
+        raise ValueError("gyro/accel: expected a finite, valid first IMU sample (row 0)")
+    if not np.all(valid_imu):
+        # Zero-order hold: each invalid row takes the last valid row's values.
+        last_valid = np.maximum.accumulate(np.where(valid_imu, np.arange(m), 0))
+        gyro = gyro[last_valid]
+        accel = accel[last_valid]
+        logger.warning(
+            "IMU: %d of %d samples invalid or not finite; holding the previous valid sample",
+            int(np.sum(~valid_imu)),
+            m,
+        )
+    return gyro, accel, valid_imu
+
+
+def _check_imu_gaps(t_imu: np.ndarray, steps: np.ndarray, max_imu_gap: float) -> None:
+    """Refuse a gap longer than `max_imu_gap`; log the gaps longer than 10x the median step."""
+    median_dt = float(np.median(steps))
+    gaps = steps > 10.0 * median_dt
+    longest = int(np.argmax(steps))
+    if steps[longest] > max_imu_gap:
+        raise ValueError(
+            f"imu_timestamps: a gap of {steps[longest]:.3f} s after t = {t_imu[longest]:.6f} s "
+            f"(sample {longest}), expected at most max_imu_gap = {max_imu_gap} s: the filter "
+            "cannot know the motion in it and would diverge; split the sequence at the gap "
+            "(one filter run per part) or pass max_imu_gap=numpy.inf to bridge it anyway"
+        )
+    if np.any(gaps):
+        logger.warning(
+            "IMU: %d gaps longer than 10x the median step (%.4f s), longest %.3f s after "
+            "t = %.6f s (sample %d); propagating across them with the IMU reading interpolated "
+            "between the samples around each gap",
+            int(np.sum(gaps)),
+            median_dt,
+            float(steps[longest]),
+            t_imu[longest],
+            longest,
+        )
+
+
+def _check_imu(imu_timestamps, gyro, accel, imu_valid, max_imu_gap: float):
+    """The IMU checks of `make_filter_inputs`: (t_imu, gyro, accel, valid), held and checked."""
+    t_imu, steps = _check_imu_stamps(imu_timestamps)
+    gyro, accel, valid_imu = _check_imu_readings(gyro, accel, imu_valid, t_imu.size)
+    _check_imu_gaps(t_imu, steps, max_imu_gap)
+    return t_imu, gyro, accel, valid_imu
+
+
+def _mask(name: str, value, length: int) -> np.ndarray:
+    """A fresh (length,) bool mask: `value` checked, or all True where it is None."""
+    if value is None:
+        return np.ones(length, dtype=bool)
+    mask = np.asarray(value, dtype=bool)
+    if mask.shape != (length,):
+        raise ValueError(f"{name}: expected shape ({length},), found {mask.shape}")
+    return mask.copy()
+
+
+def _check_radar_stamps(radar_timestamps) -> np.ndarray:
+    """Float64 radar stamps, finite and non-decreasing."""
+    t_radar = _as_float_array("radar_timestamps", radar_timestamps, (), None)
+    if not np.all(np.isfinite(t_radar)):
+        bad = int(np.nonzero(~np.isfinite(t_radar))[0][0])
+        raise ValueError(f"radar_timestamps: expected finite stamps, found {t_radar[bad]} at {bad}")
+    if t_radar.size > 1 and np.any(np.diff(t_radar) < 0):
+        bad = int(np.nonzero(np.diff(t_radar) < 0)[0][0])
+        raise ValueError(
+            "radar_timestamps: expected non-decreasing stamps, found "
+            f"{t_radar[bad]!r} then {t_radar[bad + 1]!r} at index {bad + 1}"
+        )
+    return t_radar
+
+
+def _check_radar(radar_timestamps, radar_velocity, radar_covariance, radar_valid, t_imu):
+    """The radar checks of `make_filter_inputs`: (stamps clamped into the IMU span, velocity,
+    covariance, valid); frames outside the span are invalid, unusable ones logged."""
+    t_radar = _check_radar_stamps(radar_timestamps)
+    n = t_radar.size
+    vel = _as_float_array("radar_velocity", radar_velocity, (3,), n)
+    if radar_covariance is None:
+        cov = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    else:
+        cov = _as_float_array("radar_covariance", radar_covariance, (3, 3), n)
+    valid_radar = _mask("radar_valid", radar_valid, n)
+    outside = (t_radar < t_imu[0]) | (t_radar > t_imu[-1])
+    if np.any(outside):
+        logger.warning(
+            "radar: %d of %d frames lie outside the IMU span [%.6f, %.6f]; marked invalid",
+            int(np.sum(outside)),
+            n,
+            t_imu[0],
+            t_imu[-1],
+        )
+    valid_radar &= ~outside
+    t_radar_in = np.clip(t_radar, t_imu[0], t_imu[-1])
+    _log_unusable_measurements(vel, cov, valid_radar, radar_covariance is not None)
+    return t_radar_in, vel, cov, valid_radar
+
+
+def _log_schedule(sched: _Schedule, t_radar: np.ndarray, padded_to_longest: bool) -> None:
+    """Log a radar dropout (a warning) and a schedule with more than twice as many slots as
+    steps (debug)."""
+    between = sched.radar_interval_steps[1 : t_radar.size]  # interval j ends at frame j
+    if between.size > 2 and between.max() > 4 * max(float(np.median(between)), 1.0):
+        j = int(np.argmax(between))
+        logger.warning(
+            "radar: the longest interval between frames (ending at frame %d) holds %d IMU "
+            "steps (%.3f s), %.0fx the median: a radar dropout, across which the filter "
+            "propagates on the IMU alone",
+            j + 1,
+            int(between[j]),
+            t_radar[j + 1] - t_radar[j],
+            between[j] / max(float(np.median(between)), 1.0),
+        )
+    slots = sched.slot_dt.size
+    if slots > 2 * sched.steps:  # the filter's cost, not the data: for developers, at debug
+        logger.debug(
+            "step schedule: %d intervals x %d slots = %d slots for %d steps (%.1fx); the filter "
+            "runs every slot, padded or not%s",
+            sched.slot_dt.shape[0],
+            sched.slot_dt.shape[1],
+            slots,
+            sched.steps,
+            slots / sched.steps,
+            " (steps_per_interval pads every radar interval to the longest; leave it out to "
+            "split the long ones into chunks)"
+            if padded_to_longest
+            else "",
+        )
+
+
+def _step_schedule(sched: _Schedule, f) -> StepSchedule:
+    def i32(x):
+        return jnp.asarray(x, dtype=jnp.int32)
+
+    return StepSchedule(
+        slot_imu_index=i32(sched.slot_imu_index),
+        slot_imu_weight=f(sched.slot_imu_weight),
+        slot_dt=f(sched.slot_dt),
+        imu_slot=i32(sched.imu_slot),
+        radar_imu_index=i32(sched.radar_imu_index),
+        radar_imu_weight=f(sched.radar_imu_weight),
+        interval_frame=i32(sched.interval_frame),
+        frame_interval=i32(sched.frame_interval),
+    )
 
 
 def make_filter_inputs(
@@ -350,9 +551,9 @@ def make_filter_inputs(
     frames outside the IMU span (invalid), non-finite radar velocities (skipped by the filter),
     covariances that are not symmetric positive definite, a radar dropout (an interval between
     two frames more than 4x the median one: the filter propagates on the IMU alone across it;
-    with chunks it costs no more than its steps), and a schedule with more than twice
-    as many slots (J x K) as steps (the filter's cost grows with the slots; with chunks this
-    takes many duplicated radar stamps, without them one long radar interval).
+    with chunks it costs no more than its steps), and, at debug level, a schedule with more than
+    twice as many slots (J x K) as steps (the filter's cost grows with the slots; with chunks
+    this takes many duplicated radar stamps, without them one long radar interval).
 
     Raises:
         ValueError: wrong shapes, non-monotonic stamps, too few IMU samples, a first IMU
@@ -361,128 +562,12 @@ def make_filter_inputs(
             (`steps_per_interval` also when a radar interval needs more steps).
     """
     dtype = default_float() if dtype is None else jnp.dtype(dtype)
-    t_imu = _as_float_array("imu_timestamps", imu_timestamps, (), None)
-    m = t_imu.size
-    if m < 2:
-        raise ValueError(f"imu_timestamps: expected at least 2 samples, found {m}")
-    if not np.all(np.isfinite(t_imu)):
-        bad = int(np.nonzero(~np.isfinite(t_imu))[0][0])
-        raise ValueError(f"imu_timestamps: expected finite stamps, found {t_imu[bad]} at {bad}")
-    steps = np.diff(t_imu)
-    if np.any(steps <= 0):
-        bad = int(np.nonzero(steps <= 0)[0][0])
-        raise ValueError(
-            "imu_timestamps: expected strictly increasing stamps, found "
-            f"{t_imu[bad]!r} then {t_imu[bad + 1]!r} at index {bad + 1}"
-        )
-    gyro = _as_float_array("gyro", gyro, (3,), m).copy()
-    accel = _as_float_array("accel", accel, (3,), m).copy()
-    if imu_valid is None:
-        valid_imu = np.ones(m, dtype=bool)
-    else:
-        valid_imu = np.asarray(imu_valid, dtype=bool)
-        if valid_imu.shape != (m,):
-            raise ValueError(f"imu_valid: expected shape ({m},), found {valid_imu.shape}")
-        valid_imu = valid_imu.copy()
-    valid_imu &= np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1)
-    if not valid_imu[0]:
-        raise ValueError("gyro/accel: expected a finite, valid first IMU sample (row 0)")
-    if not np.all(valid_imu):
-        # Zero-order hold: each invalid row takes the last valid row's values.
-        last_valid = np.maximum.accumulate(np.where(valid_imu, np.arange(m), 0))
-        gyro = gyro[last_valid]
-        accel = accel[last_valid]
-        logger.warning(
-            "IMU: %d of %d samples invalid or not finite; holding the previous valid sample",
-            int(np.sum(~valid_imu)),
-            m,
-        )
-    median_dt = float(np.median(steps))
-    gaps = steps > 10.0 * median_dt
-    longest = int(np.argmax(steps))
-    if steps[longest] > max_imu_gap:
-        raise ValueError(
-            f"imu_timestamps: a gap of {steps[longest]:.3f} s after t = {t_imu[longest]:.6f} s "
-            f"(sample {longest}), expected at most max_imu_gap = {max_imu_gap} s: the filter "
-            "cannot know the motion in it and would diverge; split the sequence at the gap "
-            "(one filter run per part) or pass max_imu_gap=numpy.inf to bridge it anyway"
-        )
-    if np.any(gaps):
-        logger.warning(
-            "IMU: %d gaps longer than 10x the median step (%.4f s), longest %.3f s after "
-            "t = %.6f s (sample %d); propagating across them with the IMU reading interpolated "
-            "between the samples around each gap",
-            int(np.sum(gaps)),
-            median_dt,
-            float(steps[longest]),
-            t_imu[longest],
-            longest,
-        )
-
-    t_radar = _as_float_array("radar_timestamps", radar_timestamps, (), None)
-    n = t_radar.size
-    if not np.all(np.isfinite(t_radar)):
-        bad = int(np.nonzero(~np.isfinite(t_radar))[0][0])
-        raise ValueError(f"radar_timestamps: expected finite stamps, found {t_radar[bad]} at {bad}")
-    if n > 1 and np.any(np.diff(t_radar) < 0):
-        bad = int(np.nonzero(np.diff(t_radar) < 0)[0][0])
-        raise ValueError(
-            "radar_timestamps: expected non-decreasing stamps, found "
-            f"{t_radar[bad]!r} then {t_radar[bad + 1]!r} at index {bad + 1}"
-        )
-    vel = _as_float_array("radar_velocity", radar_velocity, (3,), n)
-    if radar_covariance is None:
-        cov = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-    else:
-        cov = _as_float_array("radar_covariance", radar_covariance, (3, 3), n)
-    if radar_valid is None:
-        valid_radar = np.ones(n, dtype=bool)
-    else:
-        valid_radar = np.asarray(radar_valid, dtype=bool)
-        if valid_radar.shape != (n,):
-            raise ValueError(f"radar_valid: expected shape ({n},), found {valid_radar.shape}")
-        valid_radar = valid_radar.copy()
-    outside = (t_radar < t_imu[0]) | (t_radar > t_imu[-1])
-    if np.any(outside):
-        logger.warning(
-            "radar: %d of %d frames lie outside the IMU span [%.6f, %.6f]; marked invalid",
-            int(np.sum(outside)),
-            n,
-            t_imu[0],
-            t_imu[-1],
-        )
-    valid_radar &= ~outside
-    t_radar_in = np.clip(t_radar, t_imu[0], t_imu[-1])
-    _log_unusable_measurements(vel, cov, valid_radar, radar_covariance is not None)
-
-    sched = _build_schedule(t_imu, t_radar_in, steps_per_interval, chunk_steps)
-    between = sched.radar_interval_steps[1:n]  # radar interval j ends at frame j: j = 1 .. N-1
-    if between.size > 2 and between.max() > 4 * max(float(np.median(between)), 1.0):
-        j = int(np.argmax(between))
-        logger.warning(
-            "radar: the longest interval between frames (ending at frame %d) holds %d IMU "
-            "steps (%.3f s), %.0fx the median: a radar dropout, across which the filter "
-            "propagates on the IMU alone",
-            j + 1,
-            int(between[j]),
-            t_radar_in[j + 1] - t_radar_in[j],
-            between[j] / max(float(np.median(between)), 1.0),
-        )
-    slots = sched.slot_dt.size
-    if slots > 2 * sched.steps:
-        logger.warning(
-            "step schedule: %d intervals x %d slots = %d slots for %d steps (%.1fx); the filter "
-            "runs every slot, padded or not%s",
-            sched.slot_dt.shape[0],
-            sched.slot_dt.shape[1],
-            slots,
-            sched.steps,
-            slots / sched.steps,
-            " (steps_per_interval pads every radar interval to the longest; leave it out to "
-            "split the long ones into chunks)"
-            if steps_per_interval is not None
-            else "",
-        )
+    t_imu, gyro, accel, valid_imu = _check_imu(imu_timestamps, gyro, accel, imu_valid, max_imu_gap)
+    t_radar, vel, cov, valid_radar = _check_radar(
+        radar_timestamps, radar_velocity, radar_covariance, radar_valid, t_imu
+    )
+    sched = _build_schedule(t_imu, t_radar, steps_per_interval, chunk_steps)
+    _log_schedule(sched, t_radar, steps_per_interval is not None)
     t0 = t_imu[0]
 
     def f(x):
@@ -493,20 +578,11 @@ def make_filter_inputs(
         gyro=f(gyro),
         accel=f(accel),
         imu_valid=jnp.asarray(valid_imu),
-        radar_timestamps=f(t_radar_in - t0),
+        radar_timestamps=f(t_radar - t0),
         radar_velocity=f(vel),
         radar_covariance=f(cov),
         radar_valid=jnp.asarray(valid_radar),
-        schedule=StepSchedule(
-            slot_imu_index=jnp.asarray(sched.slot_imu_index, dtype=jnp.int32),
-            slot_imu_weight=f(sched.slot_imu_weight),
-            slot_dt=f(sched.slot_dt),
-            imu_slot=jnp.asarray(sched.imu_slot, dtype=jnp.int32),
-            radar_imu_index=jnp.asarray(sched.radar_imu_index, dtype=jnp.int32),
-            radar_imu_weight=f(sched.radar_imu_weight),
-            interval_frame=jnp.asarray(sched.interval_frame, dtype=jnp.int32),
-            frame_interval=jnp.asarray(sched.frame_interval, dtype=jnp.int32),
-        ),
+        schedule=_step_schedule(sched, f),
     )
 
 

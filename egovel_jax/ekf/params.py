@@ -9,6 +9,7 @@ from scalars or arrays and checks every field.
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -78,6 +79,79 @@ class FilterParams(NamedTuple):
     health_warmup: Array
 
 
+def _vec3(name, x, dtype):
+    a = jnp.asarray(x, dtype=dtype)
+    if a.shape == ():
+        a = jnp.full((3,), a, dtype=dtype)
+    if a.shape != (3,):
+        raise ValueError(f"{name}: expected a scalar or shape (3,), found {a.shape}")
+    return a
+
+
+def _scalar(name, x, dtype):
+    a = jnp.asarray(x, dtype=dtype)
+    if a.shape != ():
+        raise ValueError(f"{name}: expected a scalar, found shape {a.shape}")
+    return a
+
+
+def _positive(name, x, dtype):
+    if not float(x) > 0:
+        raise ValueError(f"{name}: expected a value > 0, found {x}")
+    return _scalar(name, x, dtype)
+
+
+def _rate(name, x, dtype):
+    if not 0.0 <= float(x) < 1.0:
+        raise ValueError(f"{name}: expected a rate in [0, 1), found {x}")
+    return _scalar(name, x, dtype)
+
+
+def _rotation(R_imu_radar, q_imu_radar, dtype):
+    """R_IR from at most one of a (3, 3) matrix and an xyzw quaternion (default identity)."""
+    if R_imu_radar is not None and q_imu_radar is not None:
+        raise ValueError("R_imu_radar, q_imu_radar: expected at most one of them, found both")
+    if q_imu_radar is not None:
+        q = jnp.asarray(q_imu_radar, dtype=dtype)
+        if q.shape != (4,):
+            raise ValueError(f"q_imu_radar: expected shape (4,) (x, y, z, w), found {q.shape}")
+        R_imu_radar = so3.quat_to_matrix(so3.normalize(q))
+    R_ir = jnp.eye(3, dtype=dtype) if R_imu_radar is None else jnp.asarray(R_imu_radar, dtype)
+    if R_ir.shape != (3, 3):
+        raise ValueError(f"R_imu_radar: expected shape (3, 3), found {R_ir.shape}")
+    return R_ir
+
+
+def _gravity(gravity, dtype):
+    g = jnp.asarray(gravity, dtype=dtype)
+    if g.shape == ():
+        return jnp.array([0.0, 0.0, 1.0], dtype=dtype) * g
+    return _vec3("gravity", g, dtype)
+
+
+def _noise_scale_bounds(noise_scale_bounds):
+    try:
+        lam_lo, lam_hi = (float(b) for b in noise_scale_bounds)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"noise_scale_bounds: expected (min, max), found {noise_scale_bounds!r}"
+        ) from None
+    if not 0 < lam_lo <= 1.0 <= lam_hi:
+        raise ValueError(
+            f"noise_scale_bounds: expected 0 < min <= 1 <= max, found {noise_scale_bounds!r}"
+        )
+    return lam_lo, lam_hi
+
+
+def _covariance(measurement_covariance, dtype):
+    r = jnp.asarray(measurement_covariance, dtype=dtype)
+    if r.shape == ():
+        r = r * jnp.eye(3, dtype=dtype)
+    if r.shape != (3, 3):
+        raise ValueError(f"measurement_covariance: expected a scalar or (3, 3), found {r.shape}")
+    return r
+
+
 def make_params(
     *,
     gyro_noise_density=9e-5,
@@ -125,61 +199,15 @@ def make_params(
         ValueError: a field of the wrong shape.
     """
     dtype = default_float() if dtype is None else jnp.dtype(dtype)
-
-    def vec3(name, x):
-        a = jnp.asarray(x, dtype=dtype)
-        if a.shape == ():
-            a = jnp.full((3,), a, dtype=dtype)
-        if a.shape != (3,):
-            raise ValueError(f"{name}: expected a scalar or shape (3,), found {a.shape}")
-        return a
-
-    def scalar(name, x):
-        a = jnp.asarray(x, dtype=dtype)
-        if a.shape != ():
-            raise ValueError(f"{name}: expected a scalar, found shape {a.shape}")
-        return a
-
-    if R_imu_radar is not None and q_imu_radar is not None:
-        raise ValueError("R_imu_radar, q_imu_radar: expected at most one of them, found both")
-    if q_imu_radar is not None:
-        q = jnp.asarray(q_imu_radar, dtype=dtype)
-        if q.shape != (4,):
-            raise ValueError(f"q_imu_radar: expected shape (4,) (x, y, z, w), found {q.shape}")
-        R_imu_radar = so3.quat_to_matrix(so3.normalize(q))
-    R_ir = jnp.eye(3, dtype=dtype) if R_imu_radar is None else jnp.asarray(R_imu_radar, dtype)
-    if R_ir.shape != (3, 3):
-        raise ValueError(f"R_imu_radar: expected shape (3, 3), found {R_ir.shape}")
-    g = jnp.asarray(gravity, dtype=dtype)
-    g_W = jnp.array([0.0, 0.0, 1.0], dtype=dtype) * g if g.shape == () else vec3("gravity", g)
-
-    def positive(name, x):
-        if not float(x) > 0:
-            raise ValueError(f"{name}: expected a value > 0, found {x}")
-        return scalar(name, x)
-
-    def rate(name, x):
-        if not 0.0 <= float(x) < 1.0:
-            raise ValueError(f"{name}: expected a rate in [0, 1), found {x}")
-        return scalar(name, x)
-
-    try:
-        lam_lo, lam_hi = (float(b) for b in noise_scale_bounds)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"noise_scale_bounds: expected (min, max), found {noise_scale_bounds!r}"
-        ) from None
-    if not 0 < lam_lo <= 1.0 <= lam_hi:
-        raise ValueError(
-            f"noise_scale_bounds: expected 0 < min <= 1 <= max, found {noise_scale_bounds!r}"
-        )
+    R_ir = _rotation(R_imu_radar, q_imu_radar, dtype)
+    g_W = _gravity(gravity, dtype)
+    lam_lo, lam_hi = _noise_scale_bounds(noise_scale_bounds)
     if float(health_on) > float(health_off):
         raise ValueError(f"health_on: expected <= health_off ({health_off}), found {health_on}")
-    r = jnp.asarray(measurement_covariance, dtype=dtype)
-    if r.shape == ():
-        r = r * jnp.eye(3, dtype=dtype)
-    if r.shape != (3, 3):
-        raise ValueError(f"measurement_covariance: expected a scalar or (3, 3), found {r.shape}")
+    r = _covariance(measurement_covariance, dtype)
+
+    vec3, scalar = partial(_vec3, dtype=dtype), partial(_scalar, dtype=dtype)
+    positive, rate = partial(_positive, dtype=dtype), partial(_rate, dtype=dtype)
     return FilterParams(
         gyro_noise_density=vec3("gyro_noise_density", gyro_noise_density),
         accel_noise_density=vec3("accel_noise_density", accel_noise_density),
