@@ -210,7 +210,7 @@ def test_interrupted_run_leaves_nothing_that_reads_as_complete(tmp_path):
 def test_default_set_refuses_a_disk_too_small(tmp_path, monkeypatch):
     from collections import namedtuple
 
-    from egovel_jax.sim import generate
+    from egovel_jax.sim import sets as generate
 
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(generate.shutil, "disk_usage", lambda p: usage(0, 0, 10**9))

@@ -181,6 +181,106 @@ def _ranges(
     return out
 
 
+def _in_view(d: np.ndarray, R_world_radar: np.ndarray, r_max: float):
+    """(r, u_world, u_radar, in view) of points at offsets d from the radar at mid-frame."""
+    r = np.linalg.norm(d, axis=1)
+    uw = d / np.maximum(r, 1e-9)[:, None]
+    ur = uw @ R_world_radar
+    return r, uw, ur, (r > 0.2) & (r < r_max) & (ur[:, 0] > 0.02)
+
+
+def _static_points(scene: Scene, p_mid, R_world_radar, r_max) -> _Points | None:
+    """The static scatterers in view at mid-frame (None: none near)."""
+    st = scene.static
+    idx = np.asarray(scene.tree.query_ball_point(p_mid, r_max + 0.05), dtype=np.int64)
+    if not idx.size:
+        return None
+    pos = st.position[idx]
+    r, uw, ur, ok = _in_view(pos - p_mid, R_world_radar, r_max)
+    idx = idx[ok]
+    sigma = st.rcs[idx] * aspect_factor(st.kind[idx], st.normal[idx], uw[ok])
+    return _Points(
+        r[ok],
+        uw[ok],
+        ur[ok],
+        sigma,
+        st.phase[idx],
+        st.kind[idx],
+        np.zeros(idx.size, bool),
+        pos[ok],
+        np.full(idx.size, -1),
+    )
+
+
+def _moving_points(scene: Scene, slot_times, p_mid, R_world_radar, r_max):
+    """(points, tracks): the movers in view at mid-frame and their (P, T, 3) positions at the
+    chirp starts (points None: no movers)."""
+    mov = scene.moving
+    mid = slot_times.size // 2
+    if not mov.rcs.size:
+        return None, np.zeros((0, slot_times.size, 3))
+    # Cull at mid-frame first; track only the movers in view over the chirp starts.
+    pm = moving_positions(scene.route, mov, slot_times[mid : mid + 1])[:, 0]
+    r, uw, ur, ok = _in_view(pm - p_mid, R_world_radar, r_max)
+    sel = np.flatnonzero(ok)
+    tracks, normals = moving_positions(scene.route, mov, slot_times, mid, points=sel)
+    sigma = mov.rcs[sel] * aspect_factor(mov.point_kind[sel], normals, uw[sel])
+    points = _Points(
+        r[sel],
+        uw[sel],
+        ur[sel],
+        sigma,
+        mov.phase[sel],
+        mov.point_kind[sel],
+        np.ones(sel.size, bool),
+        pm[sel],
+        np.arange(sel.size),
+    )
+    return points, tracks
+
+
+def _direct_cut(P: _Points, amp: np.ndarray, geom, model: RadarModel, n_floor: int):
+    """(keep, floor indices, floor amplitudes): the direct echoes that can survive the final
+    cut and the clutter-floor sample standing in for the static ones left out."""
+    # Only the strongest max_paths direct echoes can survive the final cut (ghosts are weaker
+    # than their sources), so exact ranges are computed for those alone.
+    snr = single_path_snr_db(geom, model, amp)
+    budget = model.max_paths - n_floor
+    keep = np.flatnonzero(snr >= model.min_snr_db)
+    if keep.size > budget:
+        keep = np.sort(keep[np.argsort(-amp[keep])[:budget]])
+    floor_idx, floor_amp = _floor_sample(amp, keep, P.track < 0, n_floor)
+    return keep, floor_idx, floor_amp
+
+
+def _floor_paths(F: _Points, floor_amp, p_mid, delta, geom, model) -> FramePaths:
+    return _paths(
+        lengths=2.0 * _static_ranges(F.position, p_mid, delta),
+        amp=floor_amp * np.exp(1j * F.phase),
+        u_tx=F.u_radar,
+        u_rx=F.u_radar,
+        kind=F.kind,
+        moving=F.moving,
+        ghost=np.zeros(F.r_mid.size, bool),
+        position=F.position,
+        geom=geom,
+        model=model,
+        floor=True,
+        min_snr_db=-np.inf,  # each stands in for many weaker ones: never dropped
+    )
+
+
+def _within_budget(fp: FramePaths, max_paths: int) -> FramePaths:
+    """The strongest paths within `max_paths`: the ghosts compete with the direct echoes for the
+    budget; the floor keeps its share."""
+    if fp.num_paths <= max_paths:
+        return fp
+    rest = np.flatnonzero(~fp.floor)
+    room = max_paths - int(fp.floor.sum())
+    top = rest[np.argsort(-np.abs(fp.amplitude[rest]))[:room]]
+    return FramePaths(*(f[np.sort(np.r_[top, np.flatnonzero(fp.floor)])] for f in fp))
+
+
 def frame_paths(
     scene: Scene,
     geom: RadarGeometry,
@@ -206,78 +306,21 @@ def frame_paths(
         clutter_floor: let `model.floor_paths` paths stand in for the left-out direct echoes
             (module docstring).
     """
-    mid = slot_times.size // 2
-    p_mid = radar_positions[mid]
+    p_mid = radar_positions[slot_times.size // 2]
     delta = radar_positions - p_mid
     a0 = reference_amplitude(geom, model)
     r_max = geom.max_range * 0.995
-
-    pts = []
-    st = scene.static
-    idx = np.asarray(scene.tree.query_ball_point(p_mid, r_max + 0.05), dtype=np.int64)
-    if idx.size:
-        pos = st.position[idx]
-        d = pos - p_mid
-        r = np.linalg.norm(d, axis=1)
-        uw = d / np.maximum(r, 1e-9)[:, None]
-        ur = uw @ R_world_radar
-        ok = (r > 0.2) & (r < r_max) & (ur[:, 0] > 0.02)
-        idx = idx[ok]
-        sigma = st.rcs[idx] * aspect_factor(st.kind[idx], st.normal[idx], uw[ok])
-        pts.append(
-            _Points(
-                r[ok],
-                uw[ok],
-                ur[ok],
-                sigma,
-                st.phase[idx],
-                st.kind[idx],
-                np.zeros(idx.size, bool),
-                pos[ok],
-                np.full(idx.size, -1),
-            )
-        )
-    mov = scene.moving
-    tracks = np.zeros((0, slot_times.size, 3))
-    if mov.rcs.size:
-        # Cull at mid-frame first; track only the movers in view over the chirp starts.
-        pm = moving_positions(scene.route, mov, slot_times[mid : mid + 1])[:, 0]
-        d = pm - p_mid
-        r = np.linalg.norm(d, axis=1)
-        uw = d / np.maximum(r, 1e-9)[:, None]
-        ur = uw @ R_world_radar
-        sel = np.flatnonzero((r > 0.2) & (r < r_max) & (ur[:, 0] > 0.02))
-        tracks, normals = moving_positions(scene.route, mov, slot_times, mid, points=sel)
-        sigma = mov.rcs[sel] * aspect_factor(mov.point_kind[sel], normals, uw[sel])
-        track = np.arange(sel.size)
-        pts.append(
-            _Points(
-                r[sel],
-                uw[sel],
-                ur[sel],
-                sigma,
-                mov.phase[sel],
-                mov.point_kind[sel],
-                np.ones(sel.size, bool),
-                pm[sel],
-                track,
-            )
-        )
+    static = _static_points(scene, p_mid, R_world_radar, r_max)
+    moving, tracks = _moving_points(scene, slot_times, p_mid, R_world_radar, r_max)
+    pts = [x for x in (static, moving) if x is not None]
     if not pts:
         return _empty(geom)
     P = _Points(*(np.concatenate(f) for f in zip(*pts, strict=True)))
 
     g = one_way_pattern(P.u_radar, model)
     amp = a0 * np.sqrt(P.sigma) / P.r_mid**2 * g * g * if_response(geom, model, 2.0 * P.r_mid)
-    # Only the strongest max_paths direct echoes can survive the final cut (ghosts are weaker
-    # than their sources), so exact ranges are computed for those alone.
-    snr = single_path_snr_db(geom, model, amp)
     n_floor = min(model.floor_paths, model.max_paths) if clutter_floor else 0
-    budget = model.max_paths - n_floor
-    keep = np.flatnonzero(snr >= model.min_snr_db)
-    if keep.size > budget:
-        keep = np.sort(keep[np.argsort(-amp[keep])[:budget]])
-    floor_idx, floor_amp = _floor_sample(amp, keep, P.track < 0, n_floor)
+    keep, floor_idx, floor_amp = _direct_cut(P, amp, geom, model, n_floor)
     F = _take(P, floor_idx)
     P, amp, g = _take(P, keep), amp[keep], g[keep]
     ranges = _ranges(P, tracks, radar_positions, p_mid, delta)
@@ -296,49 +339,12 @@ def frame_paths(
         )
     ]
     if floor_idx.size:
-        parts.append(
-            _paths(
-                lengths=2.0 * _static_ranges(F.position, p_mid, delta),
-                amp=floor_amp * np.exp(1j * F.phase),
-                u_tx=F.u_radar,
-                u_rx=F.u_radar,
-                kind=F.kind,
-                moving=F.moving,
-                ghost=np.zeros(floor_idx.size, bool),
-                position=F.position,
-                geom=geom,
-                model=model,
-                floor=True,
-                min_snr_db=-np.inf,  # each stands in for many weaker ones: never dropped
-            )
-        )
+        parts.append(_floor_paths(F, floor_amp, p_mid, delta, geom, model))
     if multipath and scene.multipath is not None and amp.size:
-        parts.append(
-            _ghosts(
-                scene,
-                geom,
-                model,
-                P,
-                ranges,
-                tracks,
-                amp,
-                g,
-                radar_positions,
-                R_world_radar,
-                p_mid,
-                delta,
-                radar_arc,
-                a0,
-            )
-        )
+        mirror = (radar_positions, R_world_radar, p_mid, delta, radar_arc, a0)
+        parts.append(_ghosts(scene, geom, model, P, ranges, tracks, amp, g, *mirror))
     fp = FramePaths(*(np.concatenate(f) for f in zip(*parts, strict=True)))
-    if fp.num_paths > model.max_paths:
-        # The ghosts compete with the direct echoes for the budget; the floor keeps its share.
-        rest = np.flatnonzero(~fp.floor)
-        room = model.max_paths - int(fp.floor.sum())
-        top = rest[np.argsort(-np.abs(fp.amplitude[rest]))[:room]]
-        fp = FramePaths(*(f[np.sort(np.r_[top, np.flatnonzero(fp.floor)])] for f in fp))
-    return fp
+    return _within_budget(fp, model.max_paths)
 
 
 def _floor_sample(
