@@ -2,10 +2,10 @@
 
     python -m bench.bench_network [--configs cpu paper] [--paper-train-batch 4] [--json PATH]
 
-The configurations are read from `egovel_jax.train.CONFIGS` when this runs (architecture,
+The configurations are read from `egovel_jax.inference.CONFIGS` when this runs (architecture,
 widths, batch size and the cube shape the model reads), so the figures follow the code:
 
-- training: `egovel_jax.train.train_step` (the jitted Adam step `make train` runs) at the
+- training: `egovel_jax.steps.train_step` (the jitted Adam step `make train` runs) at the
   config's batch size for `cpu`, and at a small batch for `paper` (a few steps: the paper's
   batch of 128 is a GPU workload);
 - FLOPs: XLA's own count, `jax.jit(f).lower(...).cost_analysis()["flops"]` of the train step
@@ -15,7 +15,7 @@ widths, batch size and the cube shape the model reads), so the figures follow th
   weight pairs with `egovel_jax.nn.complex_conv2d`) at batch 8, timed alone: its analytic FLOPs
   over its time is the machine's convolution throughput, and `achieved / peak` says how much of
   it a train step uses;
-- inference: `egovel_jax.train.predict` (host cubes in, velocity and covariance out) at batch 1
+- inference: `egovel_jax.inference.predict` (host cubes in, velocity and covariance out) at batch 1
   and 32, ms per frame. docs/design.md §10 asks <= 200 ms per frame for the paper network on CPU.
 
 Inputs are random complex cubes of the normalised scale; cost does not depend on content.
@@ -30,12 +30,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench import _timing
-from egovel_jax import train as train_lib
+from egovel_jax import inference, steps
 from egovel_jax.dataset import NormStats
 from egovel_jax.nn import analytic_flops, complex_conv2d
 
 
-def model_config(run_config: train_lib.RunConfig):
+def model_config(run_config: inference.RunConfig):
     """The run's ModelConfig with its input shape filled in from the run's cube config."""
     m = run_config.model
     if None in (m.range_bins, m.doppler_bins, m.angle_bins):
@@ -83,13 +83,13 @@ def conv_peak(config, batch: int = 8, repeats: int = 3, seed: int = 0) -> dict:
 def bench_train(run_config, batch: int, repeats: int, seed: int = 0) -> dict:
     config = model_config(run_config)
     rng = np.random.default_rng(seed)
-    graphdef, params, stats = train_lib.create_model(config, seed)
-    state = train_lib.init_train_state(graphdef, params, stats, run_config.train, seed)
-    step_config = train_lib.StepConfig.of(run_config.train)
+    graphdef, params, stats = steps.create_model(config, seed)
+    state = steps.init_train_state(graphdef, params, stats, run_config.train, seed)
+    statics = steps.train_step_args(run_config.train)
     cube = jnp.asarray(_cubes(rng, batch, config.input_shape))
     velocity = jnp.asarray(rng.uniform(size=(batch, 3)).astype(np.float32))
     weight = jnp.ones((batch,), jnp.float32)
-    lowered = train_lib.train_step.lower(graphdef, step_config, state, cube, velocity, weight)
+    lowered = steps.train_step.lower(graphdef, *statics, state, cube, velocity, weight)
     flops = _flops(lowered)
     compiled = lowered.compile()
     holder = [state]
@@ -113,23 +113,23 @@ def bench_train(run_config, batch: int, repeats: int, seed: int = 0) -> dict:
 def bench_inference(run_config, batches, repeats: dict, seed: int = 0) -> dict:
     config = model_config(run_config)
     rng = np.random.default_rng(seed)
-    graphdef, params, stats = train_lib.create_model(config, seed)
+    graphdef, params, stats = steps.create_model(config, seed)
     r = config.input_shape[0]
     norm = NormStats(
         cube_scale=np.ones(r, np.float32),
         velocity_min=np.zeros(3, np.float32),
         velocity_max=np.ones(3, np.float32),
     )
-    model = train_lib.TrainedModel(graphdef, params, stats, config, norm, run_config.cube)
+    model = inference.TrainedModel(graphdef, params, stats, config, norm, run_config.cube)
     out = {}
     for b in batches:
         cubes = _cubes(rng, b, config.input_shape)
         t = _timing.time_call(
-            lambda c=cubes, b=b: train_lib.predict(model, c, batch_size=b),
+            lambda c=cubes, b=b: inference.predict(model, c, batch_size=b),
             repeats=repeats.get(b, 3),
         )
         out[str(b)] = {"batch": b, "timing": t, "ms_per_frame": 1e3 * t.median / b}
-    lowered = jax.jit(train_lib._predict_fn, static_argnums=(0,)).lower(
+    lowered = jax.jit(inference._predict_fn, static_argnums=(0,)).lower(
         graphdef,
         params,
         stats,
@@ -160,15 +160,13 @@ def run(
     overrides = overrides or {}
     out = {"configs": {}}
     for name in configs:
-        rc = overrides.get(name) or train_lib.get_config(name)
+        rc = overrides.get(name) or inference.get_config(name)
         cfg = model_config(rc)
         batch = paper_train_batch if name == "paper" else rc.train.batch_size
         entry = {
             "model": cfg.to_dict(),
             "input_shape": list(cfg.input_shape),
-            "parameters": int(
-                sum(x.size for x in jax.tree.leaves(train_lib.create_model(cfg, 0)[1]))
-            ),
+            "parameters": int(sum(x.size for x in jax.tree.leaves(steps.create_model(cfg, 0)[1]))),
             "train": bench_train(rc, batch, train_repeats),
             "inference": bench_inference(
                 rc, inference_batches, {b: (2 if b > 8 else 5) for b in inference_batches}
@@ -176,7 +174,7 @@ def run(
         }
         out["configs"][name] = entry
     peak_name = "paper" if "paper" in configs else configs[0]
-    peak_rc = overrides.get(peak_name) or train_lib.get_config(peak_name)
+    peak_rc = overrides.get(peak_name) or inference.get_config(peak_name)
     out["conv_peak"] = {"config": peak_name, **conv_peak(model_config(peak_rc), peak_batch)}
     peak = out["conv_peak"]["flops_per_s"]
     for entry in out["configs"].values():

@@ -1,4 +1,10 @@
-"""HDF5 frame datasets for CV-RDCNet (docs/design.md §6): build, splits, normalisation, batches.
+"""Frame datasets for CV-RDCNet (docs/design.md §6): data sources, splits, normalisation, batches.
+
+What training reads is a `BatchSource`: normalised batches of one split plus the statistics
+used. This module holds the protocol and its implementations: `ArraySource` (numpy arrays in
+memory; `synthetic_source` makes a small learnable one for tests and smoke runs) and
+`FrameDataset` (the HDF5 file; `egovel_jax.cube_dataset.CubeDataset` is the cube-only one).
+Writing the file is `build_dataset`, in `egovel_jax.dataset_build` and re-exported here.
 
 Storage choice: the raw ADC frames, int16, one frame per chunk, shuffle + lzf. The raw frame is
 half the bytes of the paper-size complex64 cube (3.1 MB vs 6.3 MB), lossless, and independent of
@@ -16,21 +22,18 @@ import json
 import logging
 import os
 import queue
-import re
-import shutil
 import tempfile
 import threading
 from collections.abc import Iterator, Mapping
-from collections.abc import Sequence as SequenceABC
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import h5py
 import numpy as np
-from tqdm.auto import tqdm
 
 from . import coloradar, groundtruth
 from .coloradar import layout
+from .parallel import row_batches
 from .radar import CubeConfig, make_cube_fn
 
 log = logging.getLogger("egovel_jax.dataset")
@@ -75,6 +78,170 @@ class Batch(NamedTuple):
 
 
 # =============================================================================================
+# Data sources: what training reads (`FrameDataset` below is the file-backed one)
+
+
+@runtime_checkable
+class BatchSource(Protocol):
+    """What training reads: normalised batches of one split, plus the statistics used.
+
+    `batches` yields every frame of the split once, in an order fixed by (seed, epoch) when
+    shuffling; the last batch may be short.
+    """
+
+    norm: NormStats
+    cube_shape: tuple[int, int, int]  # (range_bins, doppler_bins, angle_bins)
+
+    def num_frames(self, split: str) -> int: ...
+
+    def batches(
+        self, split: str, batch_size: int, *, shuffle: bool, seed: int, epoch: int
+    ) -> Iterator[Batch]: ...
+
+
+def norm_stats_from_arrays(cubes: np.ndarray, velocities: np.ndarray) -> NormStats:
+    """Training-split statistics as `dataset.NormStats` describes them.
+
+    `cube_scale[r] = max over frames, Doppler, angle of max(|re|, |im|)` (1 where a range bin is
+    all zero), `velocity_min/max` per axis (max = min + 1 where an axis is constant).
+    """
+    peak = np.maximum(np.abs(cubes.real), np.abs(cubes.imag)).max(axis=(0, 2, 3))
+    cube_scale = np.where(peak > 0, peak, 1.0).astype(np.float32)
+    vmin = velocities.min(axis=0).astype(np.float32)
+    vmax = velocities.max(axis=0).astype(np.float32)
+    vmax = np.where(vmax > vmin, vmax, vmin + 1.0).astype(np.float32)
+    return NormStats(cube_scale=cube_scale, velocity_min=vmin, velocity_max=vmax)
+
+
+class ArraySource:
+    """In-memory `BatchSource` over numpy arrays.
+
+    Args:
+        cubes: (N, range_bins, doppler_bins, angle_bins) complex, un-normalised.
+        velocities: (N, 3) radar-frame velocity, m/s.
+        splits: split name -> array of frame indices (e.g. {"train": ..., "val": ..., "test": ...}).
+        norm: statistics to normalise with; default computed from the "train" split.
+    """
+
+    def __init__(
+        self,
+        cubes: np.ndarray,
+        velocities: np.ndarray,
+        splits: Mapping[str, np.ndarray],
+        norm: NormStats | None = None,
+    ):
+        cubes = np.asarray(cubes)
+        velocities = np.asarray(velocities)
+        if cubes.ndim != 4 or not np.iscomplexobj(cubes):
+            raise ValueError(
+                f"cubes must be complex (N, range_bins, doppler_bins, angle_bins), got "
+                f"{cubes.dtype} {cubes.shape}"
+            )
+        if velocities.shape != (cubes.shape[0], 3):
+            raise ValueError(
+                f"velocities must be (N, 3) = ({cubes.shape[0]}, 3), got {velocities.shape}"
+            )
+        self._splits = {}
+        for name, idx in splits.items():
+            idx = np.asarray(idx, dtype=np.int64)
+            if idx.ndim != 1 or (idx.size and (idx.min() < 0 or idx.max() >= cubes.shape[0])):
+                raise ValueError(
+                    f"split {name!r}: indices must be 1-D in [0, {cubes.shape[0]}), got "
+                    f"shape {idx.shape}, range [{idx.min() if idx.size else '-'}, "
+                    f"{idx.max() if idx.size else '-'}]"
+                )
+            self._splits[name] = idx
+        if norm is None:
+            train = self._splits.get("train")
+            if train is None or train.size == 0:
+                raise ValueError("ArraySource needs a non-empty 'train' split to compute norm")
+            norm = norm_stats_from_arrays(cubes[train], velocities[train])
+        if np.asarray(norm.cube_scale).shape != (cubes.shape[1],):
+            raise ValueError(
+                f"norm.cube_scale must have one entry per range bin ({cubes.shape[1]}), got "
+                f"{np.asarray(norm.cube_scale).shape}"
+            )
+        self.norm = norm
+        self.cube_shape = tuple(int(v) for v in cubes.shape[1:])
+        scale = np.asarray(norm.cube_scale, np.float32)[None, :, None, None]
+        self._cubes = (cubes / scale).astype(np.complex64)
+        self._velocity = np.asarray(norm.normalise_velocity(velocities), np.float32)
+
+    def _split(self, split: str) -> np.ndarray:
+        if split not in self._splits:
+            raise ValueError(f"unknown split {split!r}; this source has {sorted(self._splits)}")
+        return self._splits[split]
+
+    def num_frames(self, split: str) -> int:
+        return int(self._split(split).size)
+
+    def batches(
+        self, split: str, batch_size: int, *, shuffle: bool, seed: int, epoch: int
+    ) -> Iterator[Batch]:
+        idx = self._split(split)
+        if shuffle:
+            idx = np.random.default_rng([seed, epoch]).permutation(idx)
+        for rows in row_batches(idx, batch_size):
+            yield Batch(cube=self._cubes[rows], velocity=self._velocity[rows], frame_id=rows)
+
+
+def synthetic_source(
+    num_frames: int = 64,
+    cube_shape: tuple[int, int, int] = (8, 16, 16),
+    *,
+    seed: int = 0,
+    num_scatterers: int = 6,
+    noise: float = 0.05,
+    max_speed: float = 1.5,
+    split_fractions: tuple[float, float] = (0.6, 0.2),
+) -> ArraySource:
+    """A small learnable stand-in for simulated frames (for tests and smoke runs).
+
+    Each frame: velocity v ~ U(-max_speed, max_speed)^3 m/s and static point scatterers at
+    random ranges and directions u (azimuth +-60 deg, elevation +-15 deg). A scatterer's
+    radial velocity `v_r = -u . v` sets its Doppler phase per loop, `pi v_r / v_max` with
+    v_max = 2 m/s; azimuth sets its phase across the channels, `pi u_y` per element; a range
+    bin holds its returns. Doppler and channel axes are Fourier transformed, as in the real
+    cube, and complex noise is added. Splits are contiguous: the first `split_fractions[0]` of
+    the frames train, the next `split_fractions[1]` validate, the rest test.
+    """
+    rng = np.random.default_rng(seed)
+    range_bins, doppler_bins, angle_bins = cube_shape
+    v = rng.uniform(-max_speed, max_speed, size=(num_frames, 3))
+    az = np.deg2rad(rng.uniform(-60, 60, size=(num_frames, num_scatterers)))
+    el = np.deg2rad(rng.uniform(-15, 15, size=(num_frames, num_scatterers)))
+    u = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
+    v_radial = -np.einsum("nkc,nc->nk", u, v)
+    amplitude = rng.uniform(0.5, 1.5, size=(num_frames, num_scatterers))
+    phase0 = rng.uniform(0, 2 * np.pi, size=(num_frames, num_scatterers))
+    range_bin = rng.integers(0, range_bins, size=(num_frames, num_scatterers))
+    loops = np.arange(doppler_bins)
+    elements = np.arange(angle_bins)
+    v_max = 2.0
+    slow = np.exp(1j * np.pi * (v_radial / v_max)[..., None] * loops)  # (N, K, D)
+    array = np.exp(1j * np.pi * u[..., 1][..., None] * elements)  # (N, K, A)
+    returns = (
+        (amplitude * np.exp(1j * phase0))[..., None, None]
+        * slow[..., :, None]
+        * array[..., None, :]
+    )  # (N, K, D, A)
+    signal = np.zeros((num_frames, range_bins, doppler_bins, angle_bins), np.complex128)
+    for k in range(num_scatterers):
+        np.add.at(signal, (np.arange(num_frames), range_bin[:, k]), returns[:, k])
+    signal += noise * (rng.standard_normal(signal.shape) + 1j * rng.standard_normal(signal.shape))
+    cubes = np.fft.fftshift(np.fft.fft2(signal, axes=(2, 3)), axes=(2, 3)).astype(np.complex64)
+    n_train = int(round(split_fractions[0] * num_frames))
+    n_val = int(round(split_fractions[1] * num_frames))
+    order = np.arange(num_frames)
+    splits = {
+        "train": order[:n_train],
+        "val": order[n_train : n_train + n_val],
+        "test": order[n_train + n_val :],
+    }
+    return ArraySource(cubes, v.astype(np.float32), splits)
+
+
+# =============================================================================================
 # Writing
 
 
@@ -91,17 +258,6 @@ class DatasetError(ValueError):
 def _config_key(cfg: CubeConfig) -> tuple[str, str]:
     text = json.dumps(dataclasses.asdict(cfg), sort_keys=True)
     return hashlib.sha1(text.encode()).hexdigest()[:12], text
-
-
-def _calib_blob(calib_dir: Path) -> bytes:
-    """The calib/ folder as an npz of its files' bytes: the file carries its own calibration."""
-    files = {
-        str(p.relative_to(calib_dir)): np.frombuffer(p.read_bytes(), np.uint8)
-        for p in sorted(calib_dir.rglob("*.txt"))
-    }
-    buf = io.BytesIO()
-    np.savez(buf, **files)
-    return buf.getvalue()
 
 
 def _calib_from_blob(blob: bytes, where: Path) -> coloradar.Calib:
@@ -136,240 +292,6 @@ class _StatsAccumulator:
         scale = np.where(self.cube_max > 0, self.cube_max, 1.0).astype(np.float32)
         span = np.maximum(self.vmax - self.vmin, 1e-3)  # a constant axis must not divide by 0
         return NormStats(scale, self.vmin.astype(np.float32), (self.vmin + span).astype(np.float32))
-
-
-def _write_stats(group: h5py.Group, stats: NormStats, cfg_text: str):
-    group.create_dataset("cube_scale", data=stats.cube_scale)
-    group.create_dataset("velocity_min", data=stats.velocity_min)
-    group.create_dataset("velocity_max", data=stats.velocity_max)
-    group.attrs["cube_config"] = cfg_text
-
-
-def build_dataset(
-    out_path: str | os.PathLike,
-    splits: Mapping[str, SequenceABC[str | os.PathLike]],
-    *,
-    cube_configs: SequenceABC[CubeConfig] = (CubeConfig.paper(), CubeConfig.cpu()),
-    compression: str | None = "lzf",
-    target: str = "auto",
-    batch_frames: int = 8,
-    overwrite: bool = False,
-    progress: bool = True,
-) -> Path:
-    """Build the training HDF5 file from Coloradar-layout sequences.
-
-    Per frame: the raw ADC frame, the ground-truth radar-frame velocity at the frame stamp
-    (docs/design.md §5: from the poses and base_to_cascade for real data; the simulator's exact
-    velocity
-    for simulated data unless `target="poses"`), the stamp and the sequence id. Normalisation
-    statistics are computed on the training split only, for each of `cube_configs`. The file is
-    written under a temporary name (`.<name>.<pid>.<random>.tmp`, flagged incomplete until the
-    last write) and renamed when complete, so an interrupted build leaves nothing that
-    `open_dataset` accepts; an exception removes the temporary file, and the next build removes
-    one that a killed build left. Before writing, every ADC file used is checked for its size
-    and the disk for room (`DatasetError` if the raw frames cannot fit).
-
-    Args:
-        out_path: the .h5 file to write.
-        splits: split name ("train", "val", "test") -> sequence names or paths.
-        cube_configs: the preprocessings whose statistics are stored (others are computed
-            when the file is opened with them); the first is the file's default.
-        compression: h5py filter for the ADC frames ("lzf", "gzip" or None).
-        target: where the velocity target comes from, "auto" | "poses" | "truth" (see
-            `target_velocity`); the choice per sequence is stored as `target_source`.
-        batch_frames: frames per cube-function call while computing statistics.
-        overwrite: replace an existing file.
-
-    Returns:
-        The path written.
-    """
-    out_path = Path(out_path)
-    if out_path.exists() and not overwrite:
-        raise FileExistsError(f"{out_path}: already exists (pass overwrite=True to rebuild)")
-    unknown = set(splits) - set(SPLITS)
-    if unknown:
-        raise ValueError(f"splits: unknown split names {sorted(unknown)}, expected {SPLITS}")
-    if not splits.get("train"):
-        raise ValueError("splits: the 'train' split is empty; statistics need training frames")
-
-    entries = [
-        (split, coloradar.open_sequence(s)) for split in SPLITS for s in splits.get(split, ())
-    ]
-    names = [seq.name for _, seq in entries]
-    if len(set(names)) != len(names):
-        raise ValueError(f"splits: a sequence is listed twice: {names}")
-    calib_dirs = {layout.find_calib_dir(seq.path).resolve() for _, seq in entries}
-    blobs = {_calib_blob(d) for d in calib_dirs}
-    if len(blobs) != 1:
-        raise ValueError(
-            f"sequences use {len(blobs)} different calib/ folders ({sorted(map(str, calib_dirs))});"
-            " one dataset holds one calibration"
-        )
-    calib = entries[0][1].calib
-    frame_shape = coloradar.adc_frame_shape(calib)
-    if not cube_configs:
-        raise ValueError("cube_configs: expected at least one CubeConfig")
-
-    if target not in TARGETS:
-        raise ValueError(f"target: expected one of {TARGETS}, found {target!r}")
-    rows = []  # (split, seq_id, frame index, stamp, velocity) after dropping frames without GT
-    target_sources = []
-    for seq_id, (split, seq) in enumerate(entries):
-        v, ok, used = target_velocity(seq, target)
-        target_sources.append(used)
-        for i in np.flatnonzero(ok):
-            rows.append((split, seq_id, int(i), float(seq.radar_timestamps[i]), v[i]))
-    n = len(rows)
-
-    for seq_id, (_, seq) in enumerate(entries):
-        _check_frame_files(seq, [r[2] for r in rows if r[1] == seq_id])
-    cube_fns = [make_cube_fn(calib, c) for c in cube_configs]
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_partials(out_path)
-    _check_free_space(out_path, n * int(np.prod(frame_shape)) * 2, compression)
-    # The writer's pid in the name lets a later build tell a killed build's leftover from one
-    # that is still running.
-    fd, tmp_name = tempfile.mkstemp(
-        dir=out_path.parent, prefix=f".{out_path.name}.{os.getpid()}.", suffix=".tmp"
-    )
-    os.close(fd)
-    tmp = Path(tmp_name)
-    stats = [_StatsAccumulator() for _ in cube_configs]
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["complete"] = False
-            adc = f.create_dataset(
-                "adc",
-                shape=(n, *frame_shape),
-                dtype=np.int16,
-                chunks=(1, *frame_shape),
-                compression=compression,
-                shuffle=compression is not None,
-            )
-            f.create_dataset(
-                "velocity", data=np.array([r[4] for r in rows], np.float32).reshape(n, 3)
-            )
-            f.create_dataset("timestamp", data=np.array([r[3] for r in rows], np.float64))
-            f.create_dataset("sequence_id", data=np.array([r[1] for r in rows], np.int32))
-            f.create_dataset("frame_index", data=np.array([r[2] for r in rows], np.int32))
-            f.create_dataset("sequence_name", data=np.array(names, dtype=h5py.string_dtype()))
-            f.create_dataset(
-                "sequence_source",
-                data=np.array([s.source for _, s in entries], dtype=h5py.string_dtype()),
-            )
-            f.create_dataset(
-                "target_source", data=np.array(target_sources, dtype=h5py.string_dtype())
-            )
-            f.create_dataset("calib", data=np.frombuffer(blobs.pop(), np.uint8))
-            for split in SPLITS:
-                f.create_dataset(
-                    f"splits/{split}",
-                    data=np.array([j for j, r in enumerate(rows) if r[0] == split], np.int64),
-                )
-            pending: list[int] = []
-
-            def flush():
-                frames = np.stack([adc[j] for j in pending])
-                v = f["velocity"][pending[0] : pending[-1] + 1]
-                for acc, fn in zip(stats, cube_fns, strict=True):
-                    acc.add(np.asarray(fn(frames)), v)
-                pending.clear()
-
-            bar = tqdm(total=n, desc=f"dataset {out_path.name}", unit="frame", disable=not progress)
-            for j, (split, seq_id, i, _, _) in enumerate(rows):
-                adc[j] = entries[seq_id][1].adc_frame_raw(i)
-                if split == "train":
-                    if pending and pending[-1] != j - 1:
-                        flush()
-                    pending.append(j)
-                    if len(pending) == batch_frames:
-                        flush()
-                bar.update()
-            if pending:
-                flush()
-            bar.close()
-            for acc, cfg in zip(stats, cube_configs, strict=True):
-                key, cfg_text = _config_key(cfg)
-                _write_stats(f.create_group(f"norm/{key}"), acc.result(out_path), cfg_text)
-            f.attrs["default_norm"] = _config_key(cube_configs[0])[0]
-            f.attrs["complete"] = True
-        _fsync(tmp)  # the rename must not reach the disk before the data it names
-        os.replace(tmp, out_path)
-        _fsync(out_path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return out_path
-
-
-def _check_frame_files(seq: coloradar.Sequence, indices: SequenceABC[int]) -> None:
-    """The ADC files `indices` of `seq` have the frame size, checked before anything is
-    written (the reader checks the first and last at open time, the others when read)."""
-    expected = int(np.prod(seq.frame_shape)) * 2
-    for i in indices:
-        path = seq.frame_files[i]
-        try:
-            size = path.stat().st_size
-        except FileNotFoundError:
-            raise coloradar.MissingFileError(path, f"ADC frame {i} of {seq.name}") from None
-        if size != expected:
-            raise coloradar.ColoradarFormatError(
-                path,
-                f"ADC frame of {size} bytes, expected {expected} (int16 I/Q, tx x rx x chirp x "
-                f"sample = {seq.frame_shape[:4]}); the dataset is not built",
-            )
-
-
-def _remove_stale_partials(out_path: Path) -> None:
-    """Delete temporary files that killed builds of `out_path` left (their writer is gone)."""
-    pattern = re.compile(rf"^\.{re.escape(out_path.name)}\.(\d+)\.[^.]+\.tmp$")
-    for p in out_path.parent.glob(f".{out_path.name}.*.tmp"):
-        m = pattern.match(p.name)
-        if m is None or _process_alive(int(m.group(1))):
-            continue
-        log.warning("%s: removing %s, left by an interrupted build", out_path, p.name)
-        p.unlink(missing_ok=True)
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process
-        return True
-    return True
-
-
-def _check_free_space(out_path: Path, raw_bytes: int, compression: str | None) -> None:
-    """Refuse a build that cannot fit: the raw frames uncompressed, or half of that with a
-    compressing filter (raw ADC noise compresses little); warn when it may not fit."""
-    free = shutil.disk_usage(out_path.parent).free
-    need = raw_bytes if compression is None else raw_bytes // 2
-    if free < need:
-        raise DatasetError(
-            f"{out_path}: {free / 1e9:.2f} GB free on its disk, the dataset needs about "
-            f"{need / 1e9:.2f} GB ({raw_bytes / 1e9:.2f} GB of raw frames, compression "
-            f"{compression}); free some space or choose another --out"
-        )
-    if free < raw_bytes:
-        log.warning(
-            "%s: %.2f GB free, the raw frames take %.2f GB before %s compression; the build may "
-            "run out of space (it then leaves nothing behind)",
-            out_path,
-            free / 1e9,
-            raw_bytes / 1e9,
-            compression,
-        )
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 TARGETS = ("auto", "poses", "truth")
@@ -479,7 +401,7 @@ class FrameDataset:
                 self.path,
             )
             acc = _StatsAccumulator()
-            for b in self._raw_batches(self.split_rows["train"], 8):
+            for b in row_batches(self.split_rows["train"], 8):
                 acc.add(self._raw_cubes(b), self.velocity[b])
             stats = acc.result(self.path)
         if stats.cube_scale.shape != (self.cube_shape[0],):
@@ -497,11 +419,6 @@ class FrameDataset:
         if split not in self.split_rows:
             raise ValueError(f"split: expected one of {SPLITS}, found {split!r}")
         return self.split_rows[split]
-
-    @staticmethod
-    def _raw_batches(rows: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
-        for s in range(0, rows.size, batch_size):
-            yield rows[s : s + batch_size]
 
     def read_adc(self, rows: np.ndarray) -> np.ndarray:
         """Raw ADC frames (B, tx, rx, chirp, sample, iq) int16 of file rows `rows`."""
@@ -553,9 +470,7 @@ class FrameDataset:
             v = self.norm.normalise_velocity(self.velocity[b]).astype(np.float32)
             return Batch(self.cubes(b), v, b.astype(np.int64))
 
-        yield from _prefetched(
-            (make(b) for b in self._raw_batches(rows, batch_size)), self._prefetch
-        )
+        yield from _prefetched((make(b) for b in row_batches(rows, batch_size)), self._prefetch)
 
     def close(self):
         self._file.close()
@@ -614,3 +529,7 @@ def open_dataset(
 ) -> FrameDataset:
     """Open a dataset built by `build_dataset` (see `FrameDataset`)."""
     return FrameDataset(path, cube_config, **kwargs)
+
+
+# The write side lives in its own module; imported last because it builds on the names above.
+from .dataset_build import build_dataset  # noqa: E402, F401

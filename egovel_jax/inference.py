@@ -13,8 +13,6 @@ It holds:
 - `TrainedModel`, `load_trained_model(run_dir)` and `predict(model, cubes)`, which maps
   network-ready cubes to the velocity mean and covariance in m/s.
 
-`egovel_jax.train` re-exports every name here, so `from egovel_jax.train import predict` keeps
-working.
 """
 
 from __future__ import annotations
@@ -34,6 +32,7 @@ from .dataset import NormStats
 from .nn.config import CPU, PAPER, ModelConfig
 from .nn.head import covariance_from_cholesky, denormalise_cholesky
 from .nn.model import CVRDCNet
+from .parallel import map_batches
 from .radar import CubeConfig
 
 # --- configuration ------------------------------------------------------------------------
@@ -163,6 +162,17 @@ class RunConfig:
             train=TrainConfig.from_dict(d["train"]),
             cube=CubeConfig(**d.get("cube", {})),
         )
+
+
+def with_defaults(stored: Mapping[str, Any]) -> dict[str, Any]:
+    """A run's stored config dict with every field its version lacked at today's default.
+
+    Runs keep their config.json from when they were started; fields added since (a new
+    `TrainConfig` option, say) read as their defaults, which is the behaviour the run was
+    trained with, so an old run resumes and compares equal to the same config today. Keys
+    outside the config (the seed, the recorded overrides) are kept as they are.
+    """
+    return {**stored, **RunConfig.from_dict(stored).to_dict()}
 
 
 CONFIGS: dict[str, RunConfig] = {
@@ -305,18 +315,12 @@ def predict(
     n = cubes.shape[0]
     if n == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3, 3), np.float32)
-    batch = min(batch_size, n)
     span = jnp.asarray(model.norm.velocity_span, jnp.float32)
     vmin = jnp.asarray(model.norm.velocity_min, jnp.float32)
-    means, covs = [], []
-    for start in range(0, n, batch):
-        chunk = cubes[start : start + batch].astype(np.complex64)
-        m = chunk.shape[0]
-        if m < batch:
-            chunk = np.concatenate([chunk, np.zeros((batch - m,) + expected, np.complex64)])
-        mean, cov = _predict_batch(
+
+    def forward(chunk: np.ndarray):
+        return _predict_batch(
             model.graphdef, model.params, model.batch_stats, jnp.asarray(chunk), span, vmin
         )
-        means.append(np.asarray(mean)[:m])
-        covs.append(np.asarray(cov)[:m])
-    return np.concatenate(means), np.concatenate(covs)
+
+    return map_batches(forward, cubes.astype(np.complex64), min(batch_size, n))

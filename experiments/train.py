@@ -31,7 +31,7 @@ class TrainArgs:
 
 
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
-    from egovel_jax.train import CONFIGS
+    from egovel_jax.inference import CONFIGS
 
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__)
     p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="preset (default cpu)")
@@ -61,7 +61,8 @@ def run(args: TrainArgs) -> None:
 
     from egovel_jax.cube_dataset import CubeDataset, is_cube_dataset
     from egovel_jax.dataset import open_dataset
-    from egovel_jax.train import get_config, train
+    from egovel_jax.inference import get_config
+    from egovel_jax.train import train
 
     run_config = get_config(args.config)
     cube_only = is_cube_dataset(args.data)

@@ -77,7 +77,7 @@ def test_timing_helpers(tmp_path):
 @pytest.fixture(scope="module")
 def results():
     """One tiny run of every benchmark, shared by the tests below."""
-    rc = bench_network.train_lib.get_config("cpu")
+    rc = bench_network.inference.get_config("cpu")
     tiny_model = dataclasses.replace(
         bench_network.model_config(rc),
         range_bins=8,

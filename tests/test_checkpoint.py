@@ -13,6 +13,9 @@ import numpy as np
 import pytest
 
 from egovel_jax import checkpoint as ckpt
+from egovel_jax import dataset as D
+from egovel_jax import inference as I
+from egovel_jax import steps as S
 from egovel_jax import train as T
 from egovel_jax.dataset import NormStats
 from egovel_jax.nn.config import ModelConfig
@@ -44,7 +47,7 @@ def assert_bit_equal(a, b):
 def test_save_restore_round_trip_is_bit_exact(rng, tmp_path):
     model = jax.tree.map(jnp.asarray, random_tree(rng))
     train = {
-        "opt_state": T.make_optimizer(T.TrainConfig()).init(
+        "opt_state": S.make_optimizer(I.TrainConfig()).init(
             jnp.asarray(rng.standard_normal(7), jnp.float32)
         ),
         "rng": jax.random.key_data(jax.random.key(3)),
@@ -195,21 +198,21 @@ TINY_MODEL = ModelConfig(
     name="tiny", num_blocks=1, block_channels=4, extractor_channels=4, head_channels=2,
     spatial_kernel=(3, 3), dropout_rate=0.1,
 )  # fmt: skip
-TINY = T.RunConfig(
-    "tiny", TINY_MODEL, T.TrainConfig(batch_size=8, learning_rate=1e-2, epochs=1, patience=10)
+TINY = I.RunConfig(
+    "tiny", TINY_MODEL, I.TrainConfig(batch_size=8, learning_rate=1e-2, epochs=1, patience=10)
 )
 
 
 @pytest.fixture(scope="module")
 def one_epoch_run(tmp_path_factory):
-    source = T.synthetic_source(40, (4, 8, 8), seed=0)
+    source = D.synthetic_source(40, (4, 8, 8), seed=0)
     run = T.train(TINY, source, tmp_path_factory.mktemp("ck") / "run", seed=0, progress=False)
     return source, run
 
 
 def test_trained_model_restores_exactly(one_epoch_run):
     _, run = one_epoch_run
-    loaded = T.load_trained_model(run.run_dir, which="latest")
+    loaded = I.load_trained_model(run.run_dir, which="latest")
     assert_bit_equal(loaded.params, as_numpy(run.final.params))
     assert_bit_equal(loaded.batch_stats, as_numpy(run.final.batch_stats))
     assert loaded.config == run.final.config and loaded.graphdef == run.final.graphdef
@@ -218,7 +221,7 @@ def test_trained_model_restores_exactly(one_epoch_run):
 
 def test_checkpoint_from_another_config_fails_clearly(one_epoch_run):
     source, run = one_epoch_run
-    wider = T.RunConfig(
+    wider = I.RunConfig(
         "tiny-wide",
         ModelConfig(**{**TINY_MODEL.to_dict(), "name": "tiny-wide", "block_channels": 6}),
         TINY.train,
@@ -234,7 +237,7 @@ def test_checkpoint_from_another_config_fails_clearly(one_epoch_run):
     with pytest.raises(ckpt.ConfigMismatchError, match="seed"):
         T.train(TINY, source, run.run_dir, seed=1, resume=True, progress=False)
     with pytest.raises(ckpt.ConfigMismatchError, match=r"'tiny'.*'cpu'"):
-        T.load_trained_model(run.run_dir, expected_config="cpu")
+        I.load_trained_model(run.run_dir, expected_config="cpu")
     # A run directory whose config.json was swapped for another config's: the arrays on disk
     # no longer fit the model it describes, and restoring says so instead of loading garbage.
     stored = json.loads((run.run_dir / ckpt.CONFIG_FILE).read_text())
@@ -242,7 +245,7 @@ def test_checkpoint_from_another_config_fails_clearly(one_epoch_run):
     (run.run_dir / ckpt.CONFIG_FILE).write_text(json.dumps(stored))
     try:
         with pytest.raises(ckpt.CheckpointError, match="does not match"):
-            T.load_trained_model(run.run_dir)
+            I.load_trained_model(run.run_dir)
     finally:
         stored["model"]["block_channels"] = 4
         (run.run_dir / ckpt.CONFIG_FILE).write_text(json.dumps(stored))
@@ -250,7 +253,7 @@ def test_checkpoint_from_another_config_fails_clearly(one_epoch_run):
 
 def test_resume_refuses_other_normalisation(one_epoch_run):
     source, run = one_epoch_run
-    other = T.synthetic_source(40, (4, 8, 8), seed=5)
+    other = D.synthetic_source(40, (4, 8, 8), seed=5)
     with pytest.raises(ckpt.CheckpointError, match="normalisation"):
         T.train(TINY, other, run.run_dir, seed=0, resume=True, progress=False)
 

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 from egovel_jax import cube_dataset as cd
-from egovel_jax.dataset import DatasetError
+from egovel_jax.dataset import BatchSource, DatasetError
 from egovel_jax.radar import CubeConfig, make_cube_fn
 from egovel_jax.sim import SequenceSimulator
-from egovel_jax.train import BatchSource
 
 
 def tiny_plan():

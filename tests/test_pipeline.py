@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from egovel_jax import dataset, sigma_calibration
+from egovel_jax import inference as I
 from egovel_jax import train as T
 from egovel_jax.fusion import (
     CALIBRATED_METHOD,
@@ -26,7 +27,7 @@ from egovel_jax.radar import CubeConfig
 from egovel_jax.sim import SimConfig, simulate_sequence
 from egovel_jax.source_noise import SourceNoise, calibrate_from_dataset
 
-TINY = T.RunConfig(
+TINY = I.RunConfig(
     "tiny-pipeline",
     ModelConfig(
         name="tiny-pipeline",
@@ -36,7 +37,7 @@ TINY = T.RunConfig(
         head_channels=2,
         spatial_kernel=(3, 3),
     ),
-    T.TrainConfig(batch_size=8, learning_rate=1e-3, epochs=2, patience=5, grad_clip_norm=1.0),
+    I.TrainConfig(batch_size=8, learning_rate=1e-3, epochs=2, patience=5, grad_clip_norm=1.0),
     CubeConfig(range_bins=32, angle_bins=24),
 )
 
@@ -137,12 +138,12 @@ def test_network_in_fusion_sees_the_training_input(pipeline):
     from egovel_jax.fusion import network_predictions
 
     _, _, root = pipeline
-    model = T.load_trained_model(root / "run")
+    model = I.load_trained_model(root / "run")
     seq = coloradar.open_sequence(root / "outdoors_run0")
     mean, cov = network_predictions(seq, model, progress=False)
     with dataset.open_dataset(root / "ds.h5", cube_config=TINY.cube) as ds:
         rows = ds.split_rows["test"]
-        ref_mean, ref_cov = T.predict(model, ds.cubes(rows), batch_size=8)
+        ref_mean, ref_cov = I.predict(model, ds.cubes(rows), batch_size=8)
     np.testing.assert_allclose(mean, ref_mean, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(cov, ref_cov, rtol=1e-3, atol=1e-7)
 
@@ -159,7 +160,7 @@ def test_predict_maps_the_head_to_physical_units_by_the_stored_min_max(pipeline)
     (cholesky_from_raw: L = diag(softplus(d) + eps) U, U unit lower, U_ij = b tanh(u_ij / b)) as
     Sigma_ij = span_i span_j Sigma_n,ij, the covariance of v = v_min + span v_n."""
     _, _, root = pipeline
-    model = T.load_trained_model(root / "run")
+    model = I.load_trained_model(root / "run")
     stored = json.loads((root / "run" / "norm_stats.json").read_text())
     vmin = np.asarray(stored["velocity_min"], np.float64)
     vmax = np.asarray(stored["velocity_max"], np.float64)
@@ -187,7 +188,7 @@ def test_predict_maps_the_head_to_physical_units_by_the_stored_min_max(pipeline)
             "w": np.zeros_like(params["cov_linear"]["w"]),
             "b": np.concatenate([d, u]).astype(np.float32),
         }
-        mean, cov = T.predict(model._replace(params=params), cubes, batch_size=8)
+        mean, cov = I.predict(model._replace(params=params), cubes, batch_size=8)
         np.testing.assert_allclose(mean, np.broadcast_to(expected_mean, mean.shape), atol=1e-5)
         np.testing.assert_allclose(cov, np.broadcast_to(expected_cov, cov.shape), rtol=1e-4)
 

@@ -14,6 +14,10 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from egovel_jax import dataset as D
+from egovel_jax import inference as I
+from egovel_jax import parallel as P
+from egovel_jax import steps as S
 from egovel_jax import train as T
 from egovel_jax.dataset import Batch
 from egovel_jax.nn.config import ModelConfig
@@ -25,16 +29,17 @@ TINY_MODEL = ModelConfig(
     name="tiny", num_blocks=1, block_channels=4, extractor_channels=4, head_channels=2,
     spatial_kernel=(3, 3), dropout_rate=0.1,
 )  # fmt: skip
-TINY = T.RunConfig(
-    "tiny", TINY_MODEL, T.TrainConfig(batch_size=8, learning_rate=1e-2, epochs=4, patience=10)
+TINY = I.RunConfig(
+    "tiny", TINY_MODEL, I.TrainConfig(batch_size=8, learning_rate=1e-2, epochs=4, patience=10)
 )
-STEP = T.StepConfig.of(TINY.train)
+STEP = S.train_step_args(TINY.train)  # (optimiser, objective, augmentations)
+OBJECTIVE = STEP[1]
 CUBE = (4, 8, 8)
 
 
 @pytest.fixture(scope="module")
 def source():
-    return T.synthetic_source(40, CUBE, seed=0)
+    return D.synthetic_source(40, CUBE, seed=0)
 
 
 def leaves_equal(a, b) -> bool:
@@ -49,7 +54,7 @@ def leaves_equal(a, b) -> bool:
 
 
 def test_array_source_protocol_batches_and_normalisation(source):
-    assert isinstance(source, T.BatchSource)
+    assert isinstance(source, D.BatchSource)
     assert source.cube_shape == CUBE
     assert [source.num_frames(s) for s in T.SPLITS] == [24, 8, 8]
     batches = list(source.batches("train", 10, shuffle=True, seed=3, epoch=1))
@@ -77,12 +82,12 @@ def test_array_source_protocol_batches_and_normalisation(source):
 def test_array_source_rejects_bad_input():
     cubes = np.zeros((4, 2, 3, 3), np.complex64)
     with pytest.raises(ValueError, match="complex"):
-        T.ArraySource(cubes.real, np.zeros((4, 3)), {"train": [0]})
+        D.ArraySource(cubes.real, np.zeros((4, 3)), {"train": [0]})
     with pytest.raises(ValueError, match=r"\(4, 3\)"):
-        T.ArraySource(cubes, np.zeros((3, 3)), {"train": [0]})
+        D.ArraySource(cubes, np.zeros((3, 3)), {"train": [0]})
     with pytest.raises(ValueError, match="split 'val'"):
-        T.ArraySource(cubes, np.zeros((4, 3)), {"train": [0], "val": [7]})
-    src = T.ArraySource(cubes + 1, np.zeros((4, 3)), {"train": [0, 1]})
+        D.ArraySource(cubes, np.zeros((4, 3)), {"train": [0], "val": [7]})
+    src = D.ArraySource(cubes + 1, np.zeros((4, 3)), {"train": [0, 1]})
     with pytest.raises(ValueError, match="unknown split 'test'"):
         src.num_frames("test")
 
@@ -90,13 +95,13 @@ def test_array_source_rejects_bad_input():
 # --- steps ----------------------------------------------------------------------------------
 
 
-MESH = T.data_mesh(jax.devices()[:1])  # as train() uses it, so the compiled step is shared
+MESH = P.data_mesh(jax.devices()[:1])  # as train() uses it, so the compiled step is shared
 
 
 def fresh_state(seed=0):
-    graphdef, params, stats = T.create_model(TINY_MODEL.with_input_shape(CUBE), seed)
-    return graphdef, T.replicate(
-        T.init_train_state(graphdef, params, stats, TINY.train, seed), MESH
+    graphdef, params, stats = S.create_model(TINY_MODEL.with_input_shape(CUBE), seed)
+    return graphdef, P.replicate(
+        S.init_train_state(graphdef, params, stats, TINY.train, seed), MESH
     )
 
 
@@ -105,38 +110,38 @@ def test_zero_weight_padding_has_no_influence(source, rng):
     the update: zeros or garbage in the padded rows give bit-for-bit the same step."""
     graphdef, state = fresh_state()
     batch = next(source.batches("train", 5, shuffle=False, seed=0, epoch=0))
-    cube, velocity, weight, n = T.pad_batch(batch, 8)
+    cube, velocity, weight, n = P.pad_batch(batch, 8)
     assert n == 5 and weight.tolist() == [1.0] * 5 + [0.0] * 3
     np.testing.assert_array_equal(cube[5:], 0)
     garbage_cube, garbage_velocity = cube.copy(), velocity.copy()
     garbage_cube[5:] = (100 * rng.standard_normal(cube[5:].shape)).astype(np.complex64)
     garbage_velocity[5:] = 50.0
     copy = jax.tree.map(jnp.copy, state)  # the step donates its input state
-    padded, m_pad = T.train_step(
-        graphdef, STEP, state, *T.shard_batch(MESH, cube, velocity, weight)
+    padded, m_pad = S.train_step(
+        graphdef, *STEP, state, *P.shard_batch(MESH, cube, velocity, weight)
     )
-    garbage, m_garbage = T.train_step(
-        graphdef, STEP, copy, *T.shard_batch(MESH, garbage_cube, garbage_velocity, weight)
+    garbage, m_garbage = S.train_step(
+        graphdef, *STEP, copy, *P.shard_batch(MESH, garbage_cube, garbage_velocity, weight)
     )
     assert float(m_pad["loss"]) == float(m_garbage["loss"])
     assert leaves_equal(padded, garbage)
     with pytest.raises(ValueError, match="expected 1..8"):
-        T.pad_batch(Batch(np.zeros((9,) + CUBE, np.complex64), np.zeros((9, 3)), np.arange(9)), 8)
+        P.pad_batch(Batch(np.zeros((9,) + CUBE, np.complex64), np.zeros((9, 3)), np.arange(9)), 8)
 
 
 def test_small_model_overfits_a_handful_of_frames(source):
     graphdef, state = fresh_state()
     batch = next(source.batches("train", 8, shuffle=False, seed=0, epoch=0))
-    cube, velocity, weight = T.shard_batch(MESH, *T.pad_batch(batch, 8)[:3])
-    _, mean0, _ = T.eval_step(graphdef, STEP, state.params, state.batch_stats, cube, velocity)
+    cube, velocity, weight = P.shard_batch(MESH, *P.pad_batch(batch, 8)[:3])
+    _, mean0, _ = S.eval_step(graphdef, OBJECTIVE, state.params, state.batch_stats, cube, velocity)
     target = np.asarray(velocity)
     initial_mae = np.abs(np.asarray(mean0) - target).mean()
     mean_predictor_mae = np.abs(target - target.mean(axis=0)).mean()
     losses = []
     for _ in range(300):
-        state, metrics = T.train_step(graphdef, STEP, state, cube, velocity, weight)
+        state, metrics = S.train_step(graphdef, *STEP, state, cube, velocity, weight)
         losses.append(float(metrics["loss"]))
-    per, mean, _ = T.eval_step(graphdef, STEP, state.params, state.batch_stats, cube, velocity)
+    per, mean, _ = S.eval_step(graphdef, OBJECTIVE, state.params, state.batch_stats, cube, velocity)
     assert np.all(np.isfinite(losses)) and int(state.step) == 300
     # Gaussian NLL from the broad initial Sigma to a tight fit: the loss falls by several nats
     # (train mode, with dropout) and in eval mode (running batch statistics) the mean error
@@ -151,7 +156,7 @@ def test_small_model_overfits_a_handful_of_frames(source):
 def test_range_phase_augmentation_keeps_what_the_label_depends_on(source):
     cube = jnp.asarray(next(source.batches("train", 8, shuffle=False, seed=0, epoch=0)).cube)
     key = jax.random.key(3)
-    rotated = np.asarray(T.random_range_phase(key, cube))
+    rotated = np.asarray(S.random_range_phase(key, cube))
     original = np.asarray(cube)
     # Magnitudes, and the phase differences between the cells of one range bin (the Doppler
     # and channel progressions), are untouched; each (frame, range bin) gets its own rotation.
@@ -161,19 +166,19 @@ def test_range_phase_augmentation_keeps_what_the_label_depends_on(source):
     np.testing.assert_allclose(per_bin, np.broadcast_to(per_bin[..., :1], per_bin.shape), atol=1e-4)
     phases = np.angle(per_bin[..., 0])
     assert np.unique(np.round(phases, 4)).size == phases.size
-    np.testing.assert_array_equal(rotated, np.asarray(T.random_range_phase(key, cube)))
+    np.testing.assert_array_equal(rotated, np.asarray(S.random_range_phase(key, cube)))
 
 
 def test_mean_warmup_loss_fits_the_mean_by_squared_error_and_sigma_by_nll(source):
     model = dataclasses.replace(TINY_MODEL, dropout_rate=0.0).with_input_shape(CUBE)
-    graphdef, params, stats = T.create_model(model, 0)
+    graphdef, params, stats = S.create_model(model, 0)
     batch = next(source.batches("train", 8, shuffle=False, seed=0, epoch=0))
     cube, velocity = jnp.asarray(batch.cube), jnp.asarray(batch.velocity)
     weight = jnp.ones((8,), jnp.float32)
-    warm, plain = STEP._replace(mean_warmup=True), STEP._replace(mean_warmup=False)
+    warm, plain = OBJECTIVE._replace(mean_warmup=True), OBJECTIVE._replace(mean_warmup=False)
 
     def loss(config, p):
-        return T._loss_and_stats(graphdef, config, p, stats, cube, velocity, weight, None)[0]
+        return S._loss_and_stats(graphdef, config, p, stats, cube, velocity, weight, None)[0]
 
     mean, _ = nnx.merge(graphdef, params, stats)(cube, train=True, sample_weight=weight)
     mse = float(jnp.mean(jnp.sum(jnp.square(velocity - mean), axis=-1)))
@@ -279,16 +284,16 @@ def test_checkpoints_selected_on_validation_mae_with_beta_nll(source, tmp_path):
     """selection="mae": the best epoch is the one of the lowest summed validation MAE (not of
     the lowest loss), it is the retained best checkpoint, and beta-NLL with global-phase
     augmentation trains (finite, recorded)."""
-    train_config = T.TrainConfig(**{**TINY.train.to_dict(), "selection": "mae",
+    train_config = I.TrainConfig(**{**TINY.train.to_dict(), "selection": "mae",
                                     "loss": "beta_nll", "augment_global_phase": True})  # fmt: skip
-    run = T.RunConfig(TINY.name, TINY.model, train_config)
+    run = I.RunConfig(TINY.name, TINY.model, train_config)
     r = T.train(run, source, tmp_path / "mae", seed=0, progress=False)
     maes = [sum(h["val_mae"]) for h in r.history]
     assert all(h["selection"] == "mae" for h in r.history)
     np.testing.assert_allclose([h["selection_value"] for h in r.history], maes)
     assert r.best_epoch == int(np.argmin(maes)) + 1
     assert all(np.isfinite(h["train_loss"]) for h in r.history)
-    best = T.load_trained_model(tmp_path / "mae", which="best")
+    best = I.load_trained_model(tmp_path / "mae", which="best")
     assert best is not None and r.best_val_loss == min(maes)
 
 
@@ -309,17 +314,17 @@ def test_early_stopping_rule():
 
 
 def test_train_stops_early_and_predicts_in_physical_units(source, tmp_path):
-    train_config = T.TrainConfig(**{**TINY.train.to_dict(), "patience": 1, "min_delta": 1e9})
-    stopping = T.RunConfig(TINY.name, TINY.model, train_config)
+    train_config = I.TrainConfig(**{**TINY.train.to_dict(), "patience": 1, "min_delta": 1e9})
+    stopping = I.RunConfig(TINY.name, TINY.model, train_config)
     r = T.train(stopping, source, tmp_path / "stop", seed=0, progress=False)
     assert r.stopped_early and r.epochs_completed == 2 and r.best_epoch == 1
 
-    model = T.load_trained_model(tmp_path / "stop", which="best")
+    model = I.load_trained_model(tmp_path / "stop", which="best")
     test = next(source.batches("test", 8, shuffle=False, seed=0, epoch=0))
-    mean, cov = T.predict(tmp_path / "stop", test.cube, batch_size=3)  # 3 + 3 + 2 (padded)
+    mean, cov = I.predict(tmp_path / "stop", test.cube, batch_size=3)  # 3 + 3 + 2 (padded)
     assert mean.shape == (8, 3) and cov.shape == (8, 3, 3)
-    _, mean_n, chol_n = T.eval_step(
-        model.graphdef, STEP, model.params, model.batch_stats,
+    _, mean_n, chol_n = S.eval_step(
+        model.graphdef, OBJECTIVE, model.params, model.batch_stats,
         jnp.asarray(test.cube), jnp.asarray(test.velocity),
     )  # fmt: skip
     span = model.norm.velocity_span
@@ -331,11 +336,11 @@ def test_train_stops_early_and_predicts_in_physical_units(source, tmp_path):
     for c in cov:
         np.linalg.cholesky(c.astype(np.float64))
     with pytest.raises(ValueError, match=r"\(N, 4, 8, 8\)"):
-        T.predict(model, np.zeros((2, 4, 8, 9), np.complex64))
+        I.predict(model, np.zeros((2, 4, 8, 9), np.complex64))
 
 
 def test_train_rejects_unusable_sources(source, tmp_path):
-    no_val = T.ArraySource(
+    no_val = D.ArraySource(
         np.ones((4,) + CUBE, np.complex64), np.zeros((4, 3)), {"train": [0, 1], "val": []}
     )
     with pytest.raises(ValueError, match="no 'val' frames"):
@@ -343,7 +348,7 @@ def test_train_rejects_unusable_sources(source, tmp_path):
     with pytest.raises(ValueError, match="'paper' expects input"):
         T.train("paper", source, tmp_path / "b", progress=False)
     with pytest.raises(ValueError, match="unknown config 'huge'"):
-        T.get_config("huge")
+        I.get_config("huge")
 
 
 def test_cli_parses_typed_arguments_and_checks_data(tmp_path, capsys):
@@ -370,9 +375,9 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
     import json, sys, jax, numpy as np
     jax.config.update("jax_numpy_dtype_promotion", "strict")
     jax.config.update("jax_numpy_rank_promotion", "raise")
-    from egovel_jax import train as T
+    from egovel_jax import inference as I, train as T
     assert jax.device_count() == 2, jax.devices()
-    run = T.RunConfig.from_dict(json.loads(sys.argv[1]))
+    run = I.RunConfig.from_dict(json.loads(sys.argv[1]))
     print("RESULT" + json.dumps(T.data_parallel_check(run, jax.devices())))
     """
 )

@@ -24,6 +24,8 @@ import numpy as np
 import pytest
 
 from egovel_jax import checkpoint as ckpt
+from egovel_jax import dataset as D
+from egovel_jax import inference as I
 from egovel_jax import train as T
 from egovel_jax.nn.config import ModelConfig
 
@@ -35,8 +37,8 @@ MODEL = ModelConfig(
     name="tiny", num_blocks=1, block_channels=4, extractor_channels=4, head_channels=2,
     spatial_kernel=(3, 3), dropout_rate=0.1,
 )  # fmt: skip
-CONFIG = T.RunConfig(
-    "tiny", MODEL, T.TrainConfig(batch_size=8, learning_rate=1e-2, epochs=EPOCHS, patience=10)
+CONFIG = I.RunConfig(
+    "tiny", MODEL, I.TrainConfig(batch_size=8, learning_rate=1e-2, epochs=EPOCHS, patience=10)
 )
 
 TRAIN_SCRIPT = '''
@@ -54,14 +56,14 @@ a = p.parse_args()
 logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 logging.getLogger("absl").setLevel(logging.ERROR)
 
-from egovel_jax import train as T
+from egovel_jax import dataset as D, inference as I, train as T
 from egovel_jax.nn.config import ModelConfig
 
 MODEL = ModelConfig(name="tiny", num_blocks=1, block_channels=4, extractor_channels=4,
                     head_channels=2, spatial_kernel=(3, 3), dropout_rate=0.1)
-CONFIG = T.RunConfig("tiny", MODEL, T.TrainConfig(batch_size=8, learning_rate=1e-2,
+CONFIG = I.RunConfig("tiny", MODEL, I.TrainConfig(batch_size=8, learning_rate=1e-2,
                                                    epochs=a.epochs, patience=10))
-source = T.synthetic_source(40, (4, 8, 8), seed=0)
+source = D.synthetic_source(40, (4, 8, 8), seed=0)
 
 
 class Pausing:
@@ -105,7 +107,7 @@ def _metrics(run_dir: Path) -> list[dict]:
 
 
 def _leaves(run_dir: Path, which="latest"):
-    model = T.load_trained_model(run_dir, which=which)
+    model = I.load_trained_model(run_dir, which=which)
     return [np.asarray(x) for x in jax.tree_util.tree_leaves((model.params, model.batch_stats))]
 
 
@@ -138,7 +140,7 @@ def runs(tmp_path_factory, jax_cache) -> Runs:
         # The reference run trains in this process (what the script does); its compiled steps
         # land in the session's compilation cache, from which both subprocesses load the very
         # same executables instead of compiling them again.
-        T.train(CONFIG, T.synthetic_source(40, (4, 8, 8), seed=0), a, seed=0, progress=False)
+        T.train(CONFIG, D.synthetic_source(40, (4, 8, 8), seed=0), a, seed=0, progress=False)
         go_kill.touch()
         kill_when(killed, Path(str(b) + ".paused"))
         at_kill = (
@@ -219,7 +221,7 @@ def test_damaged_latest_checkpoint_falls_back_to_the_previous_with_a_warning(
     assert kept == sorted({best, EPOCHS - 1, EPOCHS})  # orbax keeps the two latest and the best
     damage(steps_dir / str(EPOCHS))
     before = _tree_state(run)
-    _, params, batch_stats = T.abstract_model(MODEL.with_input_shape((4, 8, 8)))
+    _, params, batch_stats = I.abstract_model(MODEL.with_input_shape((4, 8, 8)))
     with caplog.at_level(logging.WARNING, logger="egovel_jax.checkpoint"):
         with ckpt.RunCheckpoints(run, read_only=True) as store:
             out = store.restore(
@@ -240,9 +242,9 @@ def test_damaged_latest_checkpoint_falls_back_to_the_previous_with_a_warning(
             ckpt.DamagedCheckpointError,
             match=rf"checkpoints(/{EPOCHS}/|: step\(s\) \[{EPOCHS}\] are damaged)",
         ):
-            T.load_trained_model(run, which="best")
+            I.load_trained_model(run, which="best")
     else:
-        T.load_trained_model(run, which="best")  # an intact earlier step
+        I.load_trained_model(run, which="best")  # an intact earlier step
 
 
 def test_every_checkpoint_damaged_is_an_error(runs, tmp_path):
@@ -250,7 +252,7 @@ def test_every_checkpoint_damaged_is_an_error(runs, tmp_path):
     for step in (run / ckpt.STEPS_DIR).iterdir():
         _damage_flip_one_bit(step)
     with pytest.raises(ckpt.DamagedCheckpointError, match=r"every checkpoint is damaged"):
-        T.load_trained_model(run, which="latest")
+        I.load_trained_model(run, which="latest")
 
 
 @pytest.mark.slow  # one more training subprocess (~10 s); the fallback itself is tested above
@@ -311,7 +313,7 @@ def test_unwritable_output_folder_is_reported_before_training(kind, tmp_path, mo
         with pytest.raises(
             ckpt.OutputDirError, match=rf"{re.escape(str(out))}: cannot create the output"
         ):
-            T.train(CONFIG, T.synthetic_source(16, (4, 8, 8)), out, progress=False)
+            T.train(CONFIG, D.synthetic_source(16, (4, 8, 8)), out, progress=False)
         with pytest.raises(
             ckpt.OutputDirError, match=rf"{re.escape(str(out))}: cannot create the output"
         ):
@@ -335,7 +337,7 @@ def test_output_folder_that_cannot_take_a_file_is_reported(tmp_path, monkeypatch
     with pytest.raises(
         ckpt.OutputDirError, match=rf"{re.escape(str(out))}: the output folder is not writable"
     ):
-        T.train(CONFIG, T.synthetic_source(16, (4, 8, 8)), out, progress=False)
+        T.train(CONFIG, D.synthetic_source(16, (4, 8, 8)), out, progress=False)
     assert list(out.iterdir()) == []
 
 
@@ -358,7 +360,7 @@ def test_full_disk_is_reported_before_training(tmp_path, monkeypatch):
         match=rf"{re.escape(str(out))}: only 1\.0 MiB free on its disk, expected at least "
         r"64\.0 MiB",
     ):
-        T.train(CONFIG, T.synthetic_source(16, (4, 8, 8)), out, progress=False)
+        T.train(CONFIG, D.synthetic_source(16, (4, 8, 8)), out, progress=False)
     assert not (out / ckpt.CONFIG_FILE).exists() and not (out / ckpt.STEPS_DIR).exists()
 
 
