@@ -31,6 +31,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -43,6 +44,7 @@ from tqdm.auto import tqdm
 from . import checkpoint as ckpt
 from .dataset import BatchSource, NormStats, synthetic_source
 from .inference import RunConfig, TrainConfig, TrainedModel, get_config, with_defaults
+from .overrides import apply_overrides, check_resume_overrides, to_json
 from .parallel import data_mesh, pad_batch, replicate, shard_batch, to_host
 from .steps import (
     Objective,
@@ -258,9 +260,11 @@ def update_early_stopping(
     return state._replace(stopped=stop), improved
 
 
-def _run_config_dict(run_config: RunConfig, seed: int) -> dict[str, Any]:
+def _run_config_dict(run_config: RunConfig, seed: int, overrides: Mapping[str, Any]) -> dict:
     d = run_config.to_dict()
     d["seed"] = int(seed)
+    if overrides:  # what `--set` changed on top of the preset (docs/training.md)
+        d["overrides"] = {k: to_json(v) for k, v in overrides.items()}
     return d
 
 
@@ -293,6 +297,7 @@ def train(
     seed: int = 0,
     resume: bool = False,
     epochs: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
     devices=None,
     progress: bool = True,
 ) -> TrainResult:
@@ -308,6 +313,10 @@ def train(
         resume: continue from the latest checkpoint in `out_dir` (a fresh start if there is
             none yet).
         epochs: override the config's maximum number of epochs (e.g. to extend a run).
+        overrides: dotted field -> value (`egovel_jax.overrides`, `--set`) applied on top of
+            `config` and recorded in the run's config.json; on resume the run's recorded
+            overrides apply again, and one that contradicts the run is refused
+            (`resolve_overrides`).
         devices: devices of the data-parallel mesh (default: all).
         progress: show a tqdm progress bar.
 
@@ -318,9 +327,10 @@ def train(
         FloatingPointError: the training loss became NaN/inf.
     """
     run_dir = Path(out_dir)
-    run_config = resolve_config(get_config(config), source, epochs)
+    overrides = resolve_overrides(run_dir, overrides or {}, resume)
+    run_config = resolve_config(apply_overrides(get_config(config), overrides), source, epochs)
     mesh = _training_mesh(run_config.train, devices)
-    _open_run_dir(run_dir, _run_config_dict(run_config, seed), source.norm, resume)
+    _open_run_dir(run_dir, _run_config_dict(run_config, seed, overrides), source.norm, resume)
     graphdef, state = _initial_state(run_config, seed, mesh)
     run = _Run(run_config, source, run_dir, int(seed), mesh, graphdef,
                jax.process_index() == 0, progress)  # fmt: skip
@@ -376,6 +386,20 @@ def _training_mesh(tc: TrainConfig, devices) -> Mesh:
     return mesh
 
 
+def resolve_overrides(
+    run_dir: str | Path, overrides: Mapping[str, Any], resume: bool
+) -> dict[str, Any]:
+    """The overrides a run is trained with: `overrides`, and on resume the run's recorded ones
+    updated by them, after refusing (ConfigMismatchError) any that contradicts the run's
+    recorded config; `train.epochs` may change, as `--epochs` may."""
+    run_dir = Path(run_dir)
+    if not (resume and ckpt.has_run_metadata(run_dir)):
+        return dict(overrides)
+    stored, _ = ckpt.load_run_metadata(run_dir)
+    check_resume_overrides(run_dir, with_defaults(stored), overrides, allowed=("train.epochs",))
+    return {**stored.get("overrides", {}), **overrides}
+
+
 def _open_run_dir(run_dir: Path, config_dict: dict, norm: NormStats, resume: bool) -> None:
     """Write the run's config and statistics; an existing run must be resumed and match."""
     if ckpt.has_run_metadata(run_dir):
@@ -385,8 +409,11 @@ def _open_run_dir(run_dir: Path, config_dict: dict, norm: NormStats, resume: boo
                 f"continue it, or choose another output directory"
             )
         stored, stored_norm = ckpt.load_run_metadata(run_dir)
-        # Fields added since the run was written compare at their defaults.
-        ckpt.check_config(run_dir, with_defaults(stored), config_dict, ignore=("train.epochs",))
+        # Fields added since the run was written compare at their defaults (`with_defaults`);
+        # the overrides themselves are compared through the fields they set.
+        stored = {k: v for k, v in with_defaults(stored).items() if k != "overrides"}
+        requested = {k: v for k, v in config_dict.items() if k != "overrides"}
+        ckpt.check_config(run_dir, stored, requested, ignore=("train.epochs",))
         if not ckpt.norm_equal(stored_norm, norm):
             raise ckpt.CheckpointError(
                 f"{run_dir / ckpt.NORM_FILE}: the run was trained with other normalisation "

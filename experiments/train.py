@@ -3,7 +3,9 @@
 Thin CLI over `egovel_jax.train.train` (docs/design.md §6). `--data` is a cube-only set
 (`experiments.simulate_cubes`, what `make train` uses) or an ADC frame set
 (`experiments.build_dataset`). `--resume` continues a killed run from its latest checkpoint in
-DIR; `--epochs` overrides the preset's maximum. After training, the sources' noise models are
+DIR; `--epochs` overrides the preset's maximum; `--set SECTION.FIELD=VALUE ...` overrides any
+field of the run config (`model`, `train`, `cube`; typed, recorded in DIR/config.json, refused
+on `--resume` where it contradicts the run). After training, the sources' noise models are
 fitted on the validation split of `--calibration-data` (an ADC frame set: the classical
 Doppler LSQ needs raw frames; default `--data` when that is one) into DIR/source_noise.json.
 """
@@ -14,6 +16,7 @@ import argparse
 import dataclasses
 import logging
 from pathlib import Path
+from typing import Any
 
 from .common import run_reporting_errors
 
@@ -28,10 +31,12 @@ class TrainArgs:
     seed: int = 0
     progress: bool = True
     calibration_data: Path | None = None
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)  # --set, typed
 
 
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
-    from egovel_jax.inference import CONFIGS
+    from egovel_jax.inference import CONFIGS, get_config
+    from egovel_jax.overrides import OverrideError, apply_overrides, parse_overrides
 
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__)
     p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="preset (default cpu)")
@@ -47,12 +52,28 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
         default=None,
         help="ADC frame dataset whose validation split fits source_noise.json (default: --data)",
     )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override fields of the preset, e.g. --set train.learning_rate=1e-3 "
+        "model.block_channels=16 (typed by the config; recorded in the run's config.json)",
+    )
     a = p.parse_args(argv)
     if a.epochs is not None and a.epochs < 1:
         p.error(f"--epochs must be >= 1, got {a.epochs}")
+    try:
+        overrides = parse_overrides(a.overrides)
+        apply_overrides(get_config(a.config), overrides)  # the configs' own checks, up front
+    except OverrideError as e:
+        p.error(str(e))
     return TrainArgs(
-        a.config, a.data, a.out, a.resume, a.epochs, a.seed, a.progress, a.calibration_data
-    )
+        a.config, a.data, a.out, a.resume, a.epochs, a.seed, a.progress, a.calibration_data,
+        overrides,
+    )  # fmt: skip
 
 
 def run(args: TrainArgs) -> None:
@@ -62,9 +83,13 @@ def run(args: TrainArgs) -> None:
     from egovel_jax.cube_dataset import CubeDataset, is_cube_dataset
     from egovel_jax.dataset import open_dataset
     from egovel_jax.inference import get_config
-    from egovel_jax.train import train
+    from egovel_jax.overrides import apply_overrides
+    from egovel_jax.train import resolve_overrides, train
 
-    run_config = get_config(args.config)
+    # The run's overrides (on --resume, its recorded ones too) fix the cube config the data is
+    # opened with, so they are resolved before the data.
+    overrides = resolve_overrides(args.out, args.overrides, args.resume)
+    run_config = apply_overrides(get_config(args.config), overrides)
     cube_only = is_cube_dataset(args.data)
     calibration = args.calibration_data or (None if cube_only else args.data)
     if calibration is not None and not calibration.exists():
@@ -82,6 +107,7 @@ def run(args: TrainArgs) -> None:
         seed=args.seed,
         resume=args.resume,
         epochs=args.epochs,
+        overrides=overrides,
         progress=args.progress,
     )
     source.close()
