@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -105,26 +106,9 @@ def _schedule_figures(inputs: ekf.FilterInputs) -> dict:
 # --- filterpy driven with the same model ------------------------------------------------------
 
 
-def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> np.ndarray:
-    """The error-state EKF of `egovel_jax.ekf` on filterpy's `ExtendedKalmanFilter`.
-
-    filterpy holds the 12-dim error state x (zero between updates) and P; `predict_x` mechanises
-    the nominal state with the midpoint rule (module docstring of `egovel_jax.ekf.filter`), F and
-    Q are Phi = I + F dt and Qd of that step; `update` is filterpy's Joseph-form EKF update with
-    H = [R_IR^T R^T [v]x, R_IR^T R^T, R_IR^T [p_IR]x, 0]; the chi-square gate is applied before
-    it and the error reset (injection, P <- G P G^T) after it.
-
-    Returns:
-        (N, 3) posterior radar-frame velocity h(x+) at the radar stamps (float64).
-    """
+def _filterpy_filter(init: ekf.FilterInit, nav: dict, g_W: np.ndarray):
+    """filterpy's `ExtendedKalmanFilter` whose `predict_x` mechanises the nominal state `nav`."""
     from filterpy.kalman import ExtendedKalmanFilter
-
-    p = {k: np.asarray(v, dtype=np.float64) for k, v in params._asdict().items()}
-    R_IR, p_IR, g_W = p["R_imu_radar"], p["p_imu_radar"], p["gravity_W"]
-    qc = [p[k] ** 2 for k in NOISE]  # gyro, accel, gyro walk, accel walk (FilterParams order)
-    R_meas = p["measurement_covariance"]
-    gate = float(p["gate_threshold"])
-    nav = {k: np.asarray(v, np.float64).copy() for k, v in init.state._asdict().items()}
 
     class Nominal(ExtendedKalmanFilter):
         def predict_x(self, u=0):
@@ -140,14 +124,28 @@ def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> 
     kf = Nominal(dim_x=12, dim_z=3)
     kf.x = np.zeros(12)
     kf.P = np.asarray(init.P, np.float64).copy()
-    t, tr = s.t_imu, s.t_radar
-    gyro, accel = s.gyro, s.accel
+    return kf
 
-    def propagate(i, t0, t1):
+
+class _FilterpyRun:
+    """One run of the error-state EKF on filterpy: our Phi, Qd, H, gate and reset around it."""
+
+    def __init__(self, params: ekf.FilterParams, s: Streams, init: ekf.FilterInit):
+        p = {k: np.asarray(v, dtype=np.float64) for k, v in params._asdict().items()}
+        self.s, self.R_IR, self.p_IR = s, p["R_imu_radar"], p["p_imu_radar"]
+        self.qc = [p[k] ** 2 for k in NOISE]  # gyro, accel, gyro walk, accel walk (FilterParams)
+        self.R_meas = p["measurement_covariance"]
+        self.gate = float(p["gate_threshold"])
+        self.nav = {k: np.asarray(v, np.float64).copy() for k, v in init.state._asdict().items()}
+        self.kf = _filterpy_filter(init, self.nav, p["gravity_W"])
+        self.out = np.zeros((s.t_radar.size, 3))
+
+    def propagate(self, i, t0, t1):
+        t, nav, qc = self.s.t_imu, self.nav, self.qc
         dt = t1 - t0
         wgt = (0.5 * (t0 + t1) - t[i]) / (t[i + 1] - t[i])
-        w = (1 - wgt) * gyro[i] + wgt * gyro[i + 1] - nav["b_g"]
-        a = (1 - wgt) * accel[i] + wgt * accel[i + 1] - nav["b_a"]
+        w = (1 - wgt) * self.s.gyro[i] + wgt * self.s.gyro[i + 1] - nav["b_g"]
+        a = (1 - wgt) * self.s.accel[i] + wgt * self.s.accel[i + 1] - nav["b_a"]
         R = _quat_to_matrix(_quat_mul(nav["q_WI"], _quat_exp(0.5 * w * dt)))
         F = np.eye(12)
         F[0:3, 6:9] = -R * dt
@@ -158,57 +156,76 @@ def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> 
         Q[3:6, 3:6] = R @ np.diag(qc[1]) @ R.T * dt
         Q[6:9, 6:9] = np.diag(qc[2]) * dt
         Q[9:12, 9:12] = np.diag(qc[3]) * dt
-        kf.F, kf.Q = F, Q
-        kf.predict(u=(w, a, dt))
+        self.kf.F, self.kf.Q = F, Q
+        self.kf.predict(u=(w, a, dt))
 
-    def h(x, gyro_r):
+    def h(self, x, gyro_r):
         """h(nominal (+) x): the measurement model at the error state x."""
+        nav = self.nav
         R = _quat_to_matrix(_quat_mul(_quat_exp(x[0:3]), nav["q_WI"]))
         w = gyro_r - nav["b_g"] - x[6:9]
-        return R_IR.T @ (R.T @ (nav["v_W"] + x[3:6]) + np.cross(w, p_IR))
+        return self.R_IR.T @ (R.T @ (nav["v_W"] + x[3:6]) + np.cross(w, self.p_IR))
 
-    def H_jac(x):
-        A = R_IR.T @ _quat_to_matrix(nav["q_WI"]).T
+    def H_jac(self, x):
+        A = self.R_IR.T @ _quat_to_matrix(self.nav["q_WI"]).T
         H = np.zeros((3, 12))
-        H[:, 0:3] = A @ _skew(nav["v_W"])
+        H[:, 0:3] = A @ _skew(self.nav["v_W"])
         H[:, 3:6] = A
-        H[:, 6:9] = R_IR.T @ _skew(p_IR)
+        H[:, 6:9] = self.R_IR.T @ _skew(self.p_IR)
         return H
 
-    out = np.zeros((tr.size, 3))
-
-    def update(j):
+    def update(self, j):
+        t, tr, kf = self.s.t_imu, self.s.t_radar, self.kf
         i = min(max(int(np.searchsorted(t, tr[j], side="right")) - 1, 0), t.size - 2)
         wgt = min(max((tr[j] - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)
-        gyro_r = (1 - wgt) * gyro[i] + wgt * gyro[i + 1]
-        H = H_jac(kf.x)
-        y = s.z[j] - h(kf.x, gyro_r)
-        S = H @ kf.P @ H.T + R_meas
-        if float(y @ np.linalg.solve(S, y)) <= gate:
-            kf.update(s.z[j], H_jac, lambda x: h(x, gyro_r), R=R_meas)
-            dx = kf.x
-            q = _quat_mul(_quat_exp(dx[0:3]), nav["q_WI"])
-            nav["q_WI"] = q / np.linalg.norm(q)
-            nav["v_W"] = nav["v_W"] + dx[3:6]
-            nav["b_g"] = nav["b_g"] + dx[6:9]
-            nav["b_a"] = nav["b_a"] + dx[9:12]
-            G = np.eye(12)
-            G[0:3, 0:3] += 0.5 * _skew(dx[0:3])
-            P = G @ kf.P @ G.T
-            kf.P = 0.5 * (P + P.T)
-            kf.x = np.zeros(12)
-        out[j] = h(np.zeros(12), gyro_r)
+        gyro_r = (1 - wgt) * self.s.gyro[i] + wgt * self.s.gyro[i + 1]
+        H = self.H_jac(kf.x)
+        y = self.s.z[j] - self.h(kf.x, gyro_r)
+        S = H @ kf.P @ H.T + self.R_meas
+        if float(y @ np.linalg.solve(S, y)) <= self.gate:
+            kf.update(self.s.z[j], self.H_jac, lambda x: self.h(x, gyro_r), R=self.R_meas)
+            self.reset(kf.x)
+        self.out[j] = self.h(np.zeros(12), gyro_r)
 
+    def reset(self, dx):
+        """Inject the error state into the nominal one and reset it (P <- G P G^T)."""
+        nav, kf = self.nav, self.kf
+        q = _quat_mul(_quat_exp(dx[0:3]), nav["q_WI"])
+        nav["q_WI"] = q / np.linalg.norm(q)
+        nav["v_W"] = nav["v_W"] + dx[3:6]
+        nav["b_g"] = nav["b_g"] + dx[6:9]
+        nav["b_a"] = nav["b_a"] + dx[9:12]
+        G = np.eye(12)
+        G[0:3, 0:3] += 0.5 * _skew(dx[0:3])
+        P = G @ kf.P @ G.T
+        kf.P = 0.5 * (P + P.T)
+        kf.x = np.zeros(12)
+
+
+def run_filterpy(params: ekf.FilterParams, s: Streams, init: ekf.FilterInit) -> np.ndarray:
+    """The error-state EKF of `egovel_jax.ekf` on filterpy's `ExtendedKalmanFilter`.
+
+    filterpy holds the 12-dim error state x (zero between updates) and P; `predict_x` mechanises
+    the nominal state with the midpoint rule (module docstring of `egovel_jax.ekf.filter`), F and
+    Q are Phi = I + F dt and Qd of that step; `update` is filterpy's Joseph-form EKF update with
+    H = [R_IR^T R^T [v]x, R_IR^T R^T, R_IR^T [p_IR]x, 0]; the chi-square gate is applied before
+    it and the error reset (injection, P <- G P G^T) after it.
+
+    Returns:
+        (N, 3) posterior radar-frame velocity h(x+) at the radar stamps (float64).
+    """
+    f = _FilterpyRun(params, s, init)
+    t, tr = s.t_imu, s.t_radar
     j, t_cur = 0, t[0]
     for i in range(t.size - 1):
         while j < tr.size and tr[j] < t[i + 1]:
-            propagate(i, t_cur, tr[j])
+            f.propagate(i, t_cur, tr[j])
             t_cur = tr[j]
-            update(j)
+            f.update(j)
             j += 1
-        propagate(i, t_cur, t[i + 1])
+        f.propagate(i, t_cur, t[i + 1])
         t_cur = t[i + 1]
-    return out
+    return f.out
 
 
 # --- the gradient -----------------------------------------------------------------------------
@@ -282,39 +299,23 @@ def _update_figures(update, t, calls, steps, params, streams, ref_args, init) ->
     }
 
 
-def run(
-    duration: float = 60.0,
-    batches: tuple[int, ...] = (8, 64),
-    repeats: int = 15,
-    baseline_repeats: int = 3,
-    before: bool = True,
-    gradient: bool = True,
-    updates: tuple[str, ...] = ekf.UPDATES,
-) -> dict:
-    """All filter figures as a JSON-ready dict (see the module docstring).
+class _Realistic(NamedTuple):
+    """The realistic schedule's streams, inputs (chunked and not), outputs and figures."""
 
-    Args:
-        duration: seconds of data per sequence.
-        batches: sequence counts for the vmapped runs.
-        repeats, baseline_repeats: timed calls of the JAX functions and of the NumPy baselines.
-        before: also time the gradient as traced before the covariance step was rematerialised.
-        gradient: time the gradient at all (its compilation is the slowest part).
-        updates: the radar updates of the `updates` entry (needs `gradient`; () skips it).
-    """
-    if duration <= 0:
-        raise ValueError(f"duration: expected > 0 s, found {duration}")
-    block = _timing.jax_block
-    streams = make_streams(duration)
-    params = _params()
-    inputs = _inputs(streams)
-    init = ekf.init_from_groundtruth(streams.q0, streams.v0)
-    steps = int(streams.t_imu.size - 1)
-    frames = int(streams.t_radar.size)
+    schedule: dict
+    streams: Streams
+    inputs: ekf.FilterInputs
+    unchunked: ekf.FilterInputs
+    init: ekf.FilterInit
+    steps: int
+    out: object
+    out_unchunked: object
+    t_unchunked: _timing.Timing
 
-    run_fn = ekf.jit_filter()
-    out = jax.tree_util.tree_map(np.asarray, run_fn(params, inputs, init))
 
-    # The realistic schedule (module docstring), chunked (the default) and without chunks.
+def _realistic(duration, params, run_fn, baseline_repeats, block) -> _Realistic:
+    """The realistic schedule (module docstring), chunked (the default) and without chunks; the
+    unchunked one timed here, back to back."""
     shrink = min(1.0, duration / 12.0)
     schedule = {k: v * shrink if k in ("lead_s", "trail_s", "dropout_s") else v
                 for k, v in REALISTIC.items()}  # fmt: skip
@@ -322,77 +323,90 @@ def run(
     real_inputs = _inputs(real)
     real_unchunked = _inputs(real, steps_per_interval=_longest_radar_interval(real))
     real_init = ekf.init_from_groundtruth(real.q0, real.v0)
-    real_steps = int(real.t_imu.size - 1)
     real_out = jax.tree_util.tree_map(np.asarray, run_fn(params, real_inputs, real_init))
     real_out_u = jax.tree_util.tree_map(np.asarray, run_fn(params, real_unchunked, real_init))
     t_unchunked = _timing.time_call(
         lambda: run_fn(params, real_unchunked, real_init), repeats=baseline_repeats, block=block
     )
+    steps = int(real.t_imu.size - 1)
+    outputs = (real_out, real_out_u, t_unchunked)
+    return _Realistic(schedule, real, real_inputs, real_unchunked, real_init, steps, *outputs)
 
-    # The NumPy baselines (seconds per call): a few calls, no warm-up needed.
-    ref_args = (
+
+def _ref_args(streams: Streams) -> tuple:
+    """The raw-stream arguments of `run_filter_reference` (between params and init)."""
+    return (
         streams.t_imu,
         streams.gyro,
         streams.accel,
         streams.t_radar,
         streams.z,
         streams.radar_cov,
-        np.ones(frames, bool),
+        np.ones(int(streams.t_radar.size), bool),
     )
-    t_ref = _timing.time_call(
-        lambda: run_filter_reference(params, *ref_args, init), repeats=baseline_repeats, warmup=0
-    )
-    ref = run_filter_reference(params, *ref_args, init)
-    t_fp = _timing.time_call(
-        lambda: run_filterpy(params, streams, init), repeats=baseline_repeats, warmup=0
-    )
-    v_fp = run_filterpy(params, streams, init)
 
-    # run_filter, the loss forward and the gradient(s), interleaved round by round.
-    calls = {
-        "run_filter": lambda: run_fn(params, inputs, init),
-        "realistic": lambda: run_fn(params, real_inputs, real_init),
-    }
-    if gradient:
-        truth = jnp.asarray(streams.z_true, dtype=inputs.gyro.dtype)
-        noise = (
-            params.gyro_noise_density,
-            params.accel_noise_density,
-            params.gyro_bias_random_walk,
-            params.accel_bias_random_walk,
-        )
-        args = (noise, params, inputs, init, truth)
-        loss_fn = ekf.jit_filter(_velocity_loss)
-        grad_fn = _grad_fn()
-        calls["forward"] = lambda: loss_fn(*args)
-        calls["gradient"] = lambda: grad_fn(*args)
-        grad = [np.asarray(g) for g in grad_fn(*args)]
-        if before:
-            # `run_filter` looks `_propagate_covariance` up when it is traced, so a function
-            # traced while the old step is in place is the code before the change.
-            current = filter_module._propagate_covariance
-            filter_module._propagate_covariance = _propagate_covariance_without_remat
-            try:
-                grad_before = _grad_fn()
-                g_before = [np.asarray(g) for g in grad_before(*args)]
-            finally:
-                filter_module._propagate_covariance = current
-            calls["gradient_before"] = lambda: grad_before(*args)
-        for update in updates:
-            if update == "ekf":  # the figures above are the EKF's
-                calls.update(ekf_run_filter=calls["run_filter"], ekf_forward=calls["forward"])
-                calls["ekf_gradient"] = calls["gradient"]
-            else:
-                calls.update(_update_calls(update, params, inputs, init, args))
-    # The EKF's aliases are timed once, under their first names.
-    aliases = {"ekf_run_filter": "run_filter", "ekf_forward": "forward", "ekf_gradient": "gradient"}
-    timed = {k: f for k, f in calls.items() if k not in aliases}
+
+def _gradient_calls(params, inputs, init, streams, before, updates, calls) -> tuple:
+    """Add the loss forward, the gradient(s) and the other updates' calls to `calls`.
+
+    Returns:
+        (args of the loss, the gradient's value, the before-change gradient's value or None).
+    """
+    truth = jnp.asarray(streams.z_true, dtype=inputs.gyro.dtype)
+    noise = (
+        params.gyro_noise_density,
+        params.accel_noise_density,
+        params.gyro_bias_random_walk,
+        params.accel_bias_random_walk,
+    )
+    args = (noise, params, inputs, init, truth)
+    loss_fn = ekf.jit_filter(_velocity_loss)
+    grad_fn = _grad_fn()
+    calls["forward"] = lambda: loss_fn(*args)
+    calls["gradient"] = lambda: grad_fn(*args)
+    grad = [np.asarray(g) for g in grad_fn(*args)]
+    g_before = None
+    if before:
+        # `run_filter` looks `_propagate_covariance` up when it is traced, so a function
+        # traced while the old step is in place is the code before the change.
+        current = filter_module._propagate_covariance
+        filter_module._propagate_covariance = _propagate_covariance_without_remat
+        try:
+            grad_before = _grad_fn()
+            g_before = [np.asarray(g) for g in grad_before(*args)]
+        finally:
+            filter_module._propagate_covariance = current
+        calls["gradient_before"] = lambda: grad_before(*args)
+    for update in updates:
+        if update == "ekf":  # the figures above are the EKF's
+            calls.update(ekf_run_filter=calls["run_filter"], ekf_forward=calls["forward"])
+            calls["ekf_gradient"] = calls["gradient"]
+        else:
+            calls.update(_update_calls(update, params, inputs, init, args))
+    return args, grad, g_before
+
+
+#: The EKF's calls of `updates` are those of `jax.single` and `gradient`: timed once.
+_EKF_ALIASES = {
+    "ekf_run_filter": "run_filter",
+    "ekf_forward": "forward",
+    "ekf_gradient": "gradient",
+}
+
+
+def _time_calls(calls: dict, repeats: int, block) -> dict:
+    """Time `calls` interleaved, round by round; the EKF's aliases get their originals' times."""
+    timed = {k: f for k, f in calls.items() if k not in _EKF_ALIASES}
     t = _timing.time_interleaved(timed, repeats=repeats, block=block)
-    t.update({k: t[v] for k, v in aliases.items() if k in calls})
+    t.update({k: t[v] for k, v in _EKF_ALIASES.items() if k in calls})
+    return t
+
+
+def _baseline_figures(inputs, duration, steps, frames, t, out, ref, t_ref, t_fp, v_fp) -> dict:
+    """`workload`, `jax` (its single-sequence figures), `numpy_reference` and `filterpy`."""
     t_jax = t["run_filter"]
     jax_rate = t_jax.rate(steps)
-
-    result = {
+    return {
         "workload": {
             "duration_s": duration,
             "imu_rate_hz": 200.0,
@@ -424,69 +438,81 @@ def run(
             "max_abs_velocity_diff_vs_reference": float(np.max(np.abs(v_fp - ref.radar_velocity))),
         },
     }
-    t_real = t["realistic"]
-    result["realistic"] = {
+
+
+def _realistic_figures(duration, real: _Realistic, t_real, jax_rate) -> dict:
+    """The `realistic` entry (module docstring)."""
+    return {
         "workload": {
             "duration_s": duration,
-            **schedule,
-            "imu_steps": real_steps,
-            "radar_frames": int(real.t_radar.size),
-            **_schedule_figures(real_inputs),
+            **real.schedule,
+            "imu_steps": real.steps,
+            "radar_frames": int(real.streams.t_radar.size),
+            **_schedule_figures(real.inputs),
         },
         "timed": "interleaved with run_filter on the clean schedule, round by round",
         "timing": t_real,
-        "imu_steps_per_s": t_real.rate(real_steps),
-        "over_clean": t_real.rate(real_steps) / jax_rate,
-        "applied_frames": int(real_out.radar_applied.sum()),
+        "imu_steps_per_s": t_real.rate(real.steps),
+        "over_clean": t_real.rate(real.steps) / jax_rate,
+        "applied_frames": int(real.out.radar_applied.sum()),
         "max_abs_velocity_diff_vs_unchunked": float(
-            np.max(np.abs(real_out.radar_velocity - real_out_u.radar_velocity), initial=0.0)
+            np.max(np.abs(real.out.radar_velocity - real.out_unchunked.radar_velocity), initial=0.0)
         ),
         "unchunked": {
             "what": "one interval per radar frame, every one padded to the longest",
-            **_schedule_figures(real_unchunked),
-            "timing": t_unchunked,
-            "imu_steps_per_s": t_unchunked.rate(real_steps),
+            **_schedule_figures(real.unchunked),
+            "timing": real.t_unchunked,
+            "imu_steps_per_s": real.t_unchunked.rate(real.steps),
         },
     }
-    if gradient:
-        result["gradient"] = {
-            "what": "jax.grad of mean squared radar-frame velocity error w.r.t. the 4 noise "
-            "densities",
-            "timed": "interleaved with run_filter and the forward loss, round by round",
-            "forward": t["forward"],
-            "gradient": t["gradient"],
-            "gradient_over_forward": t["gradient"].median / t["forward"].median,
-            "gradient_over_run_filter": t["gradient"].median / t_jax.median,
-            "finite": bool(all(np.all(np.isfinite(g)) for g in grad)),
+
+
+def _gradient_figures(t, grad, g_before) -> dict:
+    """The `gradient` entry, with its `before` where the before-change gradient was timed."""
+    result = {
+        "what": "jax.grad of mean squared radar-frame velocity error w.r.t. the 4 noise densities",
+        "timed": "interleaved with run_filter and the forward loss, round by round",
+        "forward": t["forward"],
+        "gradient": t["gradient"],
+        "gradient_over_forward": t["gradient"].median / t["forward"].median,
+        "gradient_over_run_filter": t["gradient"].median / t["run_filter"].median,
+        "finite": bool(all(np.all(np.isfinite(g)) for g in grad)),
+    }
+    if g_before is not None:
+        result["before"] = {
+            "what": "the same gradient without the rematerialised covariance step",
+            "gradient": t["gradient_before"],
+            "gradient_over_forward": t["gradient_before"].median / t["forward"].median,
+            "max_rel_diff_vs_after": float(
+                max(
+                    np.max(np.abs(a - b) / (np.abs(b) + 1e-30))
+                    for a, b in zip(g_before, grad, strict=True)
+                )
+            ),
         }
-        if before:
-            result["gradient"]["before"] = {
-                "what": "the same gradient without the rematerialised covariance step",
-                "gradient": t["gradient_before"],
-                "gradient_over_forward": t["gradient_before"].median / t["forward"].median,
-                "max_rel_diff_vs_after": float(
-                    max(
-                        np.max(np.abs(a - b) / (np.abs(b) + 1e-30))
-                        for a, b in zip(g_before, grad, strict=True)
-                    )
-                ),
-            }
+    return result
 
-        if updates:
-            result["updates"] = {
-                "what": "run_filter (IMU steps/s), the loss forward and the gradient of "
-                "`gradient` with each radar update, on the workload of `jax.single`",
-                "timed": "interleaved with run_filter and the gradient above, round by round",
-            }
-            for update in updates:
-                result["updates"][update] = _update_figures(
-                    update, t, calls, steps, params, streams, ref_args, init
-                )
-                result["updates"][update]["imu_steps_per_s_over_ekf"] = (
-                    result["updates"][update]["imu_steps_per_s"] / jax_rate
-                )
 
-    k = int(inputs.schedule.slot_dt.shape[1])
+def _updates_figures(updates, t, calls, steps, params, streams, init) -> dict:
+    """The `updates` entry (module docstring): one `_update_figures` per update."""
+    result = {
+        "what": "run_filter (IMU steps/s), the loss forward and the gradient of "
+        "`gradient` with each radar update, on the workload of `jax.single`",
+        "timed": "interleaved with run_filter and the gradient above, round by round",
+    }
+    jax_rate = t["run_filter"].rate(steps)
+    for update in updates:
+        figures = _update_figures(
+            update, t, calls, steps, params, streams, _ref_args(streams), init
+        )
+        figures["imu_steps_per_s_over_ekf"] = figures["imu_steps_per_s"] / jax_rate
+        result[update] = figures
+    return result
+
+
+def _vmap_figures(duration, batches, k, params, repeats, block, jax_rate) -> list[dict]:
+    """`jax.vmap`: `run_filter` vmapped over each batch of sequences (one K for all)."""
+    figures = []
     for b in batches:
         seqs = [make_streams(duration, seed=i) for i in range(b)]
         k = max(k, *(int(_inputs(x).schedule.slot_dt.shape[1]) for x in seqs))
@@ -500,7 +526,7 @@ def run(
             block=block,
         )
         total = sum(int(x.t_imu.size - 1) for x in seqs)
-        result["jax"]["vmap"].append(
+        figures.append(
             {
                 "batch": b,
                 "timing": t_b,
@@ -508,6 +534,71 @@ def run(
                 "scaling_vs_single": t_b.rate(total) / jax_rate,
             }
         )
+    return figures
+
+
+def run(
+    duration: float = 60.0,
+    batches: tuple[int, ...] = (8, 64),
+    repeats: int = 15,
+    baseline_repeats: int = 3,
+    before: bool = True,
+    gradient: bool = True,
+    updates: tuple[str, ...] = ekf.UPDATES,
+) -> dict:
+    """All filter figures as a JSON-ready dict (see the module docstring).
+
+    Args:
+        duration: seconds of data per sequence.
+        batches: sequence counts for the vmapped runs.
+        repeats, baseline_repeats: timed calls of the JAX functions and of the NumPy baselines.
+        before: also time the gradient as traced before the covariance step was rematerialised.
+        gradient: time the gradient at all (its compilation is the slowest part).
+        updates: the radar updates of the `updates` entry (needs `gradient`; () skips it).
+    """
+    if duration <= 0:
+        raise ValueError(f"duration: expected > 0 s, found {duration}")
+    block = _timing.jax_block
+    streams = make_streams(duration)
+    params = _params()
+    inputs = _inputs(streams)
+    init = ekf.init_from_groundtruth(streams.q0, streams.v0)
+    steps = int(streams.t_imu.size - 1)
+    frames = int(streams.t_radar.size)
+
+    run_fn = ekf.jit_filter()
+    out = jax.tree_util.tree_map(np.asarray, run_fn(params, inputs, init))
+    real = _realistic(duration, params, run_fn, baseline_repeats, block)
+
+    # The NumPy baselines (seconds per call): a few calls, no warm-up needed.
+    ref_args = _ref_args(streams)
+    t_ref = _timing.time_call(
+        lambda: run_filter_reference(params, *ref_args, init), repeats=baseline_repeats, warmup=0
+    )
+    ref = run_filter_reference(params, *ref_args, init)
+    t_fp = _timing.time_call(
+        lambda: run_filterpy(params, streams, init), repeats=baseline_repeats, warmup=0
+    )
+    v_fp = run_filterpy(params, streams, init)
+
+    # run_filter, the loss forward and the gradient(s), interleaved round by round.
+    calls = {
+        "run_filter": lambda: run_fn(params, inputs, init),
+        "realistic": lambda: run_fn(params, real.inputs, real.init),
+    }
+    if gradient:
+        _, grad, g_before = _gradient_calls(params, inputs, init, streams, before, updates, calls)
+    t = _time_calls(calls, repeats, block)
+    jax_rate = t["run_filter"].rate(steps)
+
+    result = _baseline_figures(inputs, duration, steps, frames, t, out, ref, t_ref, t_fp, v_fp)
+    result["realistic"] = _realistic_figures(duration, real, t["realistic"], jax_rate)
+    if gradient:
+        result["gradient"] = _gradient_figures(t, grad, g_before)
+        if updates:
+            result["updates"] = _updates_figures(updates, t, calls, steps, params, streams, init)
+    k = int(inputs.schedule.slot_dt.shape[1])
+    result["jax"]["vmap"] = _vmap_figures(duration, batches, k, params, repeats, block, jax_rate)
     return result
 
 
