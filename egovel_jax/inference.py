@@ -80,6 +80,14 @@ class TrainConfig:
             gradient by Sigma^-1, so the mean stalls at the target average (observed on the
             simulated set); the warm-up lets the mean learn first while Sigma follows the real
             errors. Early stopping does not stop a run inside the warm-up.
+        microbatches: cut each batch into this many microbatches, run one after the other,
+            and accumulate their gradients (`optax.MultiSteps`) into one Adam step on the whole
+            batch: the effective batch stays `batch_size` (the paper's 128) while the
+            activations held are those of `batch_size / microbatches` frames. Batch norm
+            normalises each microbatch with its own statistics and updates its running
+            statistics once per step, with the frame-weighted mean of the microbatches'
+            statistics (docs/training.md, "Microbatches"). 1 (default): the unsplit step. Runs
+            written before the option read as 1.
     """
 
     batch_size: int = 128
@@ -96,6 +104,7 @@ class TrainConfig:
     loss: str = "nll"
     beta: float = 0.5
     selection: str = "loss"
+    microbatches: int = 1
 
     def __post_init__(self):
         if int(self.mean_warmup_epochs) < 0:
@@ -113,6 +122,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.loss must be one of {LOSSES}, got {self.loss!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"TrainConfig.beta must be in [0, 1], got {self.beta}")
+        if int(self.microbatches) < 1 or int(self.batch_size) % int(self.microbatches):
+            raise ValueError(
+                f"TrainConfig.microbatches must be >= 1 and divide batch_size {self.batch_size}, "
+                f"got {self.microbatches}"
+            )
         if self.selection not in SELECTIONS:
             raise ValueError(
                 f"TrainConfig.selection must be one of {SELECTIONS}, got {self.selection!r}"

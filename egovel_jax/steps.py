@@ -3,15 +3,18 @@
 
 The steps are pure functions jitted with the model's `nnx.GraphDef` and what else fixes their
 computation as static arguments: the optimiser (built once per setting by `make_optimizer`),
-the loss (`Objective`) and the augmentations (`train_step_args(config)` gives all three for a
-`TrainConfig`). The state they carry is a `TrainState` of pure dicts and
+the loss (`Objective`), the augmentations and the microbatch count (`train_step_args(config)`
+gives all four for a `TrainConfig`). The state they carry is a `TrainState` of pure dicts and
 arrays (`nnx.split` -> `jax.jit` -> `nnx.merge`). Under a data mesh (`egovel_jax.parallel`) the
 batch is split over the devices, parameters and optimiser state are replicated, and XLA inserts
 the reductions: batch-norm statistics and gradients are over the *global* batch, so the loss is
 the one a single device computes.
 
 Rows of weight 0 (the padding of a short final batch) are excluded from the loss and from the
-batch-norm statistics.
+batch-norm statistics. With `TrainConfig.microbatches = k > 1` a step cuts its batch into k
+microbatches and accumulates their gradients with `optax.MultiSteps` into one Adam step on the
+whole batch; see `_accumulated_step` and docs/training.md ("Microbatches") for the batch-norm
+statistics.
 """
 
 from __future__ import annotations
@@ -98,20 +101,25 @@ def augmentations(config: TrainConfig) -> tuple[str, ...]:
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Adam (paper), optionally after global-norm gradient clipping.
+    """Adam (paper), optionally after global-norm gradient clipping, with the gradient of
+    `config.microbatches` microbatches accumulated by `optax.MultiSteps`.
 
     One object per distinct setting: the optimiser is a static argument of the jitted train
     step, hashed by identity, so building it again for the same config must not recompile.
     """
     clip = None if config.grad_clip_norm is None else float(config.grad_clip_norm)
-    return _optimizer(float(config.learning_rate), clip)
+    return _optimizer(float(config.learning_rate), clip, int(config.microbatches))
 
 
 @functools.cache
-def _optimizer(learning_rate: float, grad_clip_norm: float | None):
+def _optimizer(learning_rate: float, grad_clip_norm: float | None, microbatches: int):
     tx = optax.adam(learning_rate)
     if grad_clip_norm is not None:
         tx = optax.chain(optax.clip_by_global_norm(grad_clip_norm), tx)
+    if microbatches > 1:
+        # Clipping sits inside, so it applies to the accumulated (effective-batch) gradient.
+        # With one microbatch the state stays Adam's alone, as the runs before the option.
+        tx = optax.MultiSteps(tx, every_k_schedule=microbatches).gradient_transformation()
     # Adam is elementwise, so it runs on all parameters raveled into one vector: the same
     # arithmetic as per leaf, but a few XLA fusions instead of several per parameter array
     # (which dominated the step's compile time on CPU). Its state is the vector's, as the
@@ -121,9 +129,9 @@ def _optimizer(learning_rate: float, grad_clip_norm: float | None):
 
 def train_step_args(config: TrainConfig, *, mean_warmup: bool = False) -> tuple:
     """`train_step`'s static arguments after the graphdef for `config`:
-    (optimiser, objective, augmentations)."""
+    (optimiser, objective, augmentations, microbatches)."""
     objective = Objective.of(config, mean_warmup=mean_warmup)
-    return make_optimizer(config), objective, augmentations(config)
+    return make_optimizer(config), objective, augmentations(config), int(config.microbatches)
 
 
 # The dropout key stream; raw key data (not typed keys) are carried so that the state
@@ -176,11 +184,76 @@ def _apply(tx: optax.GradientTransformation, grads, opt_state, params):
         return optax.apply_updates(params, updates), opt_state
 
 
+def _accumulated_step(graphdef, tx, objective, augment, k, state, cube, velocity, weight, key):
+    """Loss, batch statistics, gradient and updated parameters and optimiser state of a batch
+    cut into `k` microbatches (`TrainConfig.microbatches`), scanned one at a time.
+
+    Microbatch i holds rows i, i + k, i + 2k, ..., so that on a mesh it spans every device.
+    Gradients: microbatch i's, of its own weighted mean loss, is scaled by
+    `k max(W_i, 1) / max(W, 1)` (W_i its frame weight, W the batch's) before `optax.MultiSteps`
+    averages the k of them, so the accumulated gradient is that of the whole batch's weighted
+    mean loss whenever a frame's loss does not depend on the other frames of its batch (batch
+    norm in eval mode; in training mode each microbatch is normalised with its own statistics,
+    as in ghost batch norm). Batch-norm running statistics: every microbatch's moving-average
+    update starts from the same running statistics r, and the step keeps their frame-weighted
+    mean, `sum_i (W_i / W) (m r + (1 - m) s_i) = m r + (1 - m) sum_i (W_i / W) s_i`, i.e. one
+    update per effective batch with the mean of the microbatches' statistics s_i. A microbatch
+    of padding only (W_i = 0, statistics 0/0) contributes nothing.
+    """
+
+    def split(x):
+        return jnp.swapaxes(x.reshape((x.shape[0] // k, k) + x.shape[1:]), 0, 1)
+
+    total = jnp.sum(weight)
+
+    def body(carry, xs):
+        params, opt_state, loss, stats, grads = carry
+        c, v, w, micro_key = xs
+        (loss_i, stats_i), grads_i = _grads(
+            graphdef, objective, augment, params, state.batch_stats, c, v, w, micro_key
+        )
+        w_i = jnp.sum(w)
+        present = w_i > 0
+        scale = jnp.where(present, jnp.maximum(w_i, 1.0) / jnp.maximum(total, 1.0), 0.0)
+        share = jnp.where(present, w_i / jnp.maximum(total, 1e-30), 0.0)
+
+        def add(acc, x, c):
+            return acc + jnp.where(present, c * x, 0.0)
+
+        grads_i = jax.tree.map(lambda g: jnp.where(present, scale * g, 0.0), grads_i)
+        params, opt_state = _apply(tx, jax.tree.map(lambda g: k * g, grads_i), opt_state, params)
+        carry = (
+            params,
+            opt_state,
+            add(loss, loss_i, scale),
+            jax.tree.map(lambda a, s: add(a, s, share), stats, stats_i),
+            # Summed here as well for the step's grad_norm: MultiSteps empties its own
+            # accumulator on the last microbatch.
+            jax.tree.map(jnp.add, grads, grads_i),
+        )
+        return carry, None
+
+    zeros = functools.partial(jax.tree.map, jnp.zeros_like)
+    init = (state.params, state.opt_state, jnp.zeros((), jnp.float32),
+            zeros(state.batch_stats), zeros(state.params))  # fmt: skip
+    xs = (split(cube), split(velocity), split(weight), jax.random.split(key, k))
+    # XLA:CPU runs a loop whose body holds the convolutions about 18x slower than the same
+    # body unrolled (cpu preset, 4 microbatches of 8: 25.9 s against 1.4 s a step,
+    # docs/training.md "Microbatches"), so on CPU the loop is unrolled. Unrolled, the
+    # microbatches still run one after the other (each reads the parameters the previous
+    # MultiSteps update returned), so one microbatch's activations are live at a time (XLA
+    # temp buffers 190 MiB unrolled, 135 MiB looped, 438 MiB unsplit).
+    unroll = jax.default_backend() == "cpu"
+    (params, opt_state, loss, stats, grads), _ = jax.lax.scan(body, init, xs, unroll=unroll)
+    return loss, stats, grads, params, opt_state
+
+
 def train_step_fn(
     graphdef: nnx.GraphDef,
     tx: optax.GradientTransformation,
     objective: Objective,
     augment: tuple[str, ...],
+    microbatches: int,
     state: TrainState,
     cube: jax.Array,
     velocity: jax.Array,
@@ -193,10 +266,16 @@ def train_step_fn(
     Returns the new state and {"loss", "grad_norm"} (loss before the update).
     """
     rng, key = jax.random.split(jax.random.wrap_key_data(state.rng, impl=DROPOUT_PRNG_IMPL))
-    (loss, stats), grads = _grads(
-        graphdef, objective, augment, state.params, state.batch_stats, cube, velocity, weight, key
-    )
-    params, opt_state = _apply(tx, grads, state.opt_state, state.params)
+    if microbatches == 1:
+        (loss, stats), grads = _grads(
+            graphdef, objective, augment, state.params, state.batch_stats, cube, velocity,
+            weight, key,
+        )  # fmt: skip
+        params, opt_state = _apply(tx, grads, state.opt_state, state.params)
+    else:
+        loss, stats, grads, params, opt_state = _accumulated_step(
+            graphdef, tx, objective, augment, microbatches, state, cube, velocity, weight, key
+        )
     new_state = TrainState(params, stats, opt_state, jax.random.key_data(rng), state.step + 1)
     return new_state, {"loss": loss, "grad_norm": optax.tree.norm(grads)}
 
@@ -218,5 +297,5 @@ def eval_step_fn(
     return per_frame, mean, chol
 
 
-train_step = jax.jit(train_step_fn, static_argnums=(0, 1, 2, 3), donate_argnums=(4,))
+train_step = jax.jit(train_step_fn, static_argnums=(0, 1, 2, 3, 4), donate_argnums=(5,))
 eval_step = jax.jit(eval_step_fn, static_argnums=(0, 1))

@@ -5,7 +5,7 @@ stopping, the learning curve. What it builds on lives in modules of their own, s
 users need not import training:
 
 - `egovel_jax.steps`: `TrainState`, the optimiser, the loss and the jitted train and eval
-  steps;
+  steps (with gradient accumulation over microbatches);
 - `egovel_jax.dataset`: the data sources (`BatchSource`, `ArraySource`, `synthetic_source`,
   `FrameDataset`);
 - `egovel_jax.inference`: the run configuration (`TrainConfig`, `RunConfig`, `CONFIGS`,
@@ -379,9 +379,10 @@ def resolve_config(run_config: RunConfig, source: BatchSource, epochs: int | Non
 def _training_mesh(tc: TrainConfig, devices) -> Mesh:
     mesh = data_mesh(devices)
     n_dev = mesh.devices.size
-    if tc.batch_size % n_dev:
+    if (tc.batch_size // tc.microbatches) % n_dev:
         raise ValueError(
-            f"batch_size {tc.batch_size} is not a multiple of the {n_dev} devices of the mesh"
+            f"batch_size {tc.batch_size} / microbatches {tc.microbatches} is not a multiple of "
+            f"the {n_dev} devices of the mesh"
         )
     return mesh
 
