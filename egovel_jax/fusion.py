@@ -75,6 +75,8 @@ class FuseConfig:
         network_cov_scale: multiplies the network's Sigma_k in `cvrdcnet_ekf_vm_sigma`; None:
             the scale fitted on validation data.
         batch_size: frames per network call.
+        update: the radar update of every filter method (`ekf.run_filter`'s `update`: "ekf",
+            "iekf" or "ukf"; docs/filter_updates.md).
     """
 
     init: str = "data"
@@ -83,8 +85,13 @@ class FuseConfig:
     fixed_sigma: float | None = None
     network_cov_scale: float | None = None
     batch_size: int = 8
+    update: str = "ekf"
 
     def __post_init__(self):
+        if self.update not in ekf.UPDATES:
+            raise ValueError(
+                f"FuseConfig.update: expected one of {ekf.UPDATES}, found {self.update!r}"
+            )
         if self.init not in ("groundtruth", "data"):
             raise ValueError(
                 f"FuseConfig.init: expected 'groundtruth' or 'data', found {self.init!r}"
@@ -418,7 +425,7 @@ def run_methods(
     if reports is not None:
         reports["init_source"] = start_source
         reports["init_velocity_std"] = float(np.sqrt(np.asarray(init.P)[3, 3]))
-    run = ekf.jit_filter()
+    run = ekf.jit_filter(update=cfg.update)
     out_est: dict[str, MethodEstimate] = {}
     for name, prm in params.items():
         start = init

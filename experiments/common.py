@@ -66,7 +66,8 @@ def run_reporting_errors(fn: Callable[[], object]) -> int:
 
 
 def add_filter_arguments(p) -> None:
-    """--init, --imu and --no-robust: the filter settings shared by fuse and evaluate."""
+    """--init, --imu, --update and --no-robust: the filter settings of fuse and evaluate."""
+    from egovel_jax.ekf import UPDATES
     from egovel_jax.ekf.imu_presets import IMU_PRESETS
     from egovel_jax.fusion import FuseConfig
 
@@ -81,6 +82,13 @@ def add_filter_arguments(p) -> None:
         choices=sorted(IMU_PRESETS),
         default=FuseConfig.imu,
         help="IMU noise preset of the filter, from datasheets (default %(default)s)",
+    )
+    p.add_argument(
+        "--update",
+        choices=list(UPDATES),
+        default=FuseConfig.update,
+        help="radar update of every filter method: ekf, iekf (iterated) or ukf (unscented); "
+        "docs/filter_updates.md (default %(default)s)",
     )
     p.add_argument(
         "--no-robust",

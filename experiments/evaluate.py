@@ -201,7 +201,7 @@ def main(argv=None) -> int:
                 a.checkpoint,
                 a.out,
                 a.progress,
-                FuseConfig(init=a.init, imu=a.imu, robust=a.robust),
+                FuseConfig(init=a.init, imu=a.imu, robust=a.robust, update=a.update),
             )
         )
     )

@@ -73,7 +73,13 @@ def main(argv=None) -> int:
                 a.seq,
                 a.out,
                 a.checkpoint,
-                FuseConfig(fixed_sigma=a.fixed_sigma, init=a.init, imu=a.imu, robust=a.robust),
+                FuseConfig(
+                    fixed_sigma=a.fixed_sigma,
+                    init=a.init,
+                    imu=a.imu,
+                    robust=a.robust,
+                    update=a.update,
+                ),
                 a.progress,
             )
         )

@@ -159,3 +159,30 @@ def test_the_start_comes_from_the_credible_source():
         reports: dict = {}
         run_methods(seq, *net, truth, FuseConfig(), classical=classical, reports=reports)
         assert reports["init_source"] == expected
+
+
+def test_fuse_config_refuses_an_unknown_update():
+    with pytest.raises(ValueError, match="FuseConfig.update: expected one of"):
+        FuseConfig(update="kalman")
+
+
+@pytest.mark.parametrize("update", ["iekf", "ukf"])
+def test_every_update_fuses_an_honest_source(update, monkeypatch):
+    """`FuseConfig.update` reaches the filter: the iterated and unscented updates fuse an
+    honest source as well as it is (and never worse than the IMU alone), as the EKF does."""
+    from egovel_jax import fusion
+    from egovel_jax.fusion import summarise
+
+    compiled = []
+    real_jit = fusion.ekf.jit_filter
+    monkeypatch.setattr(
+        fusion.ekf, "jit_filter", lambda **kw: compiled.append(kw) or real_jit(**kw)
+    )
+    seq, truth = _imu_case(IMU_CASES["tactical"])
+    mean, cov = _source("honest", truth, np.random.default_rng(len("honest")))
+    estimates = run_methods(seq, mean, cov, truth, FuseConfig(update=update))
+    assert compiled == [{"update": update}]
+    summary = summarise(estimates, truth)
+    _assert_never_hurts(summary, (("cvrdcnet_ekf_vm_sigma", "cvrdcnet"),), f"tactical/{update}")
+    mae = np.asarray(summary["cvrdcnet_ekf_vm_sigma"]["mae"])
+    assert np.all(mae <= 1.1 * np.asarray(summary["cvrdcnet"]["mae"])), mae
