@@ -224,3 +224,36 @@ def test_old_run_configs_without_new_fields_load_and_resume(tmp_path):
     assert I.load_trained_model(out).config == MODEL
     longer = T.train(run, source, out, seed=0, resume=True, epochs=2, progress=False)
     assert longer.epochs_completed == 2
+
+
+def test_microbatches_over_two_devices_match_one_device():
+    """Microbatch i (rows i, i + k, ...) spans both devices of a 2-device mesh: the losses,
+    updated parameters and eval outputs equal the single-device run's."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = (
+        "import json, sys, jax\n"
+        "from egovel_jax import inference as I, train as T\n"
+        "assert jax.device_count() == 2, jax.devices()\n"
+        "run = I.RunConfig.from_dict(json.loads(sys.argv[1]))\n"
+        "print('RESULT' + json.dumps(T.data_parallel_check(run, jax.devices())))\n"
+    )
+    run = I.RunConfig("tiny", MODEL, dataclasses.replace(train_config(2), grad_clip_norm=1.0))
+    one = T.data_parallel_check(run, jax.devices()[:1])
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, json.dumps(run.to_dict())], env=env,
+        capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
+    two = json.loads(line[len("RESULT") :])
+    assert two["devices"] == 2 and two["batch_shards"] == 2 and two["params_replicated"]
+    np.testing.assert_allclose(two["losses"], one["losses"], rtol=1e-5)
+    np.testing.assert_allclose(two["eval_loss"], one["eval_loss"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(two["params"], one["params"], rtol=1e-4, atol=1e-6)
