@@ -487,7 +487,7 @@ def _network_section(net: dict) -> list[str]:
     p = net["conv_peak"]
     L = ["## Network (`bench/bench_network.py`)", ""]
     L.append(
-        f"Configs read from `egovel_jax.train.CONFIGS` at run time. Conv peak: "
+        f"Configs read from `egovel_jax.inference.CONFIGS` at run time. Conv peak: "
         f"{p['flops_per_s'] / 1e9:.1f} GFLOP/s, {p['layer']} ({_t(p['timing'])}; "
         f"{p['analytic_flops'] / 1e9:.2f} GFLOP counted analytically, XLA counts "
         f"{(p['xla_flops'] or 0) / 1e9:.2f}). Load {_load(net)}."
@@ -590,10 +590,28 @@ def write_report(results: dict, path: str | Path) -> str:
     L += _sim_section(b.get("sim", {}))
     L += _demo_section(results.get("demo"))
     L += _failures(b)
+    L += _kept_sections(path)
     L += ["## Notes", "", NOTES]
     text = "\n".join(L).rstrip() + "\n"
     Path(path).write_text(text)
     return text
+
+
+#: Sections of the page written by benchmarks outside `make bench` (each names its command);
+#: the report carries them over from the page it replaces instead of dropping them.
+KEPT_SECTIONS = ("## Training memory",)
+
+
+def _kept_sections(path: str | Path) -> list[str]:
+    old = Path(path).read_text().splitlines() if Path(path).is_file() else []
+    kept: list[str] = []
+    for heading in KEPT_SECTIONS:
+        if heading not in old:
+            continue
+        start = old.index(heading)
+        end = next((i for i in range(start + 1, len(old)) if old[i].startswith("## ")), len(old))
+        kept += [line.rstrip() for line in old[start:end]] + [""]
+    return kept
 
 
 NOTES = """\

@@ -69,3 +69,15 @@ def test_report_prints_the_per_update_table(tmp_path):
 def test_report_without_updates_has_no_update_table(tmp_path):
     text = report.write_report(_results(), tmp_path / "BENCHMARKS.md")
     assert "## Filter" in text and "### Radar updates" not in text
+
+
+def test_report_keeps_the_training_memory_section(tmp_path):
+    """`make bench` regenerates the page but keeps what `bench.bench_train_memory` wrote."""
+    page = tmp_path / "BENCHMARKS.md"
+    section = ["## Training memory", "", "| config | step |", "|---|---|", "| `cpu` | 2.09 s |"]
+    page.write_text("\n".join(["# old page", "", *section, "", "## Notes", "", "old"]) + "\n")
+    text = report.write_report(_results(), page)
+    lines = text.splitlines()
+    start = lines.index("## Training memory")
+    assert lines[start : start + len(section)] == section
+    assert lines.index("## Notes") > start and "old" not in lines and "# old page" not in lines
