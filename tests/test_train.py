@@ -185,14 +185,14 @@ def test_mean_warmup_loss_fits_the_mean_by_squared_error_and_sigma_by_nll(source
     np.testing.assert_allclose(
         float(loss(warm, params)), float(loss(plain, params)) + mse, rtol=1e-5
     )
-    g_warm = jax.grad(lambda p: loss(warm, p))(params)
-    g_plain = jax.grad(lambda p: loss(plain, p))(params)
+    g_warm = jax.jit(jax.grad(lambda p: loss(warm, p)))(params)
+    g_plain = jax.jit(jax.grad(lambda p: loss(plain, p)))(params)
 
     def g_mse(p):
         m, _ = nnx.merge(graphdef, p, stats)(cube, train=True, sample_weight=weight)
         return jnp.mean(jnp.sum(jnp.square(velocity - m), axis=-1))
 
-    g_sq = jax.grad(g_mse)(params)
+    g_sq = jax.jit(jax.grad(g_mse))(params)
     # The mean head learns from the squared error alone; the covariance head from the NLL.
     np.testing.assert_allclose(
         g_warm["mean_linear"]["w"], g_sq["mean_linear"]["w"], rtol=1e-4, atol=1e-7
