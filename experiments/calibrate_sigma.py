@@ -13,10 +13,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import logging
 from pathlib import Path
 
-from .common import run_reporting_errors
+from .common import run_reporting_errors, setup_logging
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +65,7 @@ def run(args: CalibrateSigmaArgs) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    setup_logging(fmt="%(asctime)s %(name)s: %(message)s")
     return run_reporting_errors(lambda: run(args))
 
 

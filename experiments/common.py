@@ -11,9 +11,15 @@ from pathlib import Path
 from egovel_jax import coloradar
 
 
-def setup_logging(level: int = logging.INFO) -> None:
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every file it touches
+def setup_logging(
+    level: int = logging.INFO, fmt: str = "%(levelname)s %(name)s: %(message)s"
+) -> None:
+    """The project's messages at `level`; libraries' (jax's backend probing, orbax's per-file
+    log) only from WARNING, so a user sees results and progress, not developer diagnostics."""
+    logging.basicConfig(format=fmt)
+    logging.getLogger().setLevel(logging.WARNING)
+    for name in ("egovel_jax", "experiments", "bench"):
+        logging.getLogger(name).setLevel(level)
 
 
 def require_checkpoint(run_dir: Path) -> None:

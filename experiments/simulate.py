@@ -22,7 +22,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import logging  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -36,7 +35,7 @@ from egovel_jax.sim import (  # noqa: E402
     simulate_sequence,
 )
 
-from .common import run_reporting_errors  # noqa: E402
+from .common import run_reporting_errors, setup_logging  # noqa: E402
 
 
 def _summary(results, seconds: float) -> str:
@@ -91,7 +90,7 @@ def main(argv=None) -> int:
     p.add_argument("--force", action="store_true", help="regenerate existing sequences")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging()
     out = args.out if args.out is not None else sim_data_root()
     start = time.perf_counter()
 

@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import logging
 from pathlib import Path
 from typing import Any
 
-from .common import run_reporting_errors
+from .common import run_reporting_errors, setup_logging
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,8 +133,7 @@ def run(args: TrainArgs) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every file it writes
+    setup_logging(fmt="%(asctime)s %(name)s: %(message)s")
     # Bad input (a missing or damaged --data file, an unusable --out, a checkpoint of another
     # config): one `error:` line and exit code 2 instead of a traceback.
     return run_reporting_errors(lambda: run(args))
