@@ -65,10 +65,20 @@ A_k[q] = exp(j RX phase) and F_k[l, n] = exp(j 2 pi nu_kl n),
 i.e. one batched complex matrix product (L, M*Q, K) @ (L, K, N), which is where the time goes.
 F is built by a baby-step/giant-step split n = B a + b of the exponent (two small tables and one
 product), not by N complex exponentials per path.
+
+The same sum is, per loop, a type-1 non-uniform FFT with M*Q transforms sharing the K points
+theta_kl = 2 pi nu_kl: `synthesize(..., method="nufft")` evaluates it with finufft
+(`nufft1d1` plan, n_trans = M*Q, isign +1, double precision, eps `NUFFT_EPS`; the modes
+-N/2..N/2-1 finufft returns are shifted to n = 0..N-1 by the factor exp(j (N/2) theta_kl) on the
+strengths). It agrees with the matrix product to the product's own float32 rounding (relative
+difference about 5e-7, tests/test_sim_fmcw_nufft.py), but on 2 cores it is not faster
+(finufft spreads every transform anew; the product runs at BLAS speed), so `DEFAULT_METHOD` is
+the matrix product (docs/simulator.md, "Speed").
 """
 
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
@@ -77,6 +87,12 @@ import numpy as np
 from ..coloradar.types import IQ_ORDERS, SPEED_OF_LIGHT, Calib, RadarConventions
 
 C = SPEED_OF_LIGHT
+
+METHODS = ("exact", "nufft")
+# The synthesis `synthesize` runs when given no method (module docstring).
+DEFAULT_METHOD = "exact"
+# finufft's requested relative accuracy for method="nufft" (double precision).
+NUFFT_EPS = 1e-9
 
 
 class RadarGeometry(NamedTuple):
@@ -183,6 +199,7 @@ def synthesize(
     threads: int = 1,
     conventions: RadarConventions | None = None,
     element_gain: tuple[np.ndarray, np.ndarray] | None = None,
+    method: str | None = None,
 ) -> np.ndarray:
     """Noise-free baseband ADC samples of a sum of paths (module docstring), before receiver errors.
 
@@ -200,16 +217,21 @@ def synthesize(
             Its I/Q order is not applied here but by `Receiver`.
         element_gain: (TX (M, K), RX (Q, K)) complex gains per element and path
             (`element_gains`); None: ideal identical elements and plane waves.
+        method: "exact" (the batched matrix product) or "nufft" (a type-1 NUFFT per loop,
+            finufft, one thread per loop part); None: `DEFAULT_METHOD`.
 
     Returns:
         (M, Q, L, N) complex64 (tx, rx, chirp, sample), a transposed view of a contiguous
         (L, M, Q, N) array.
 
     Raises:
-        ValueError: inconsistent shapes, or more paths than the workspace holds.
+        ValueError: inconsistent shapes, more paths than the workspace holds, an unknown method.
     """
     L, M, Q, N = geom.num_loops, geom.num_tx, geom.num_rx, geom.num_samples
     K = amplitude.shape[0]
+    method = DEFAULT_METHOD if method is None else method
+    if method not in METHODS:
+        raise ValueError(f"synthesize: method expected one of {METHODS}, found {method!r}")
     if path_length.shape != (K, L * M) or u_tx.shape != (K, 3) or u_rx.shape != (K, 3):
         raise ValueError(
             f"synthesize: expected path_length (K, {L * M}), u_tx/u_rx (K, 3) with K = {K}; "
@@ -251,6 +273,10 @@ def synthesize(
     frame_time = geom.slot_offsets[-1] - geom.slot_offsets[0]
     rate = (path_length[:, -1] - path_length[:, 0]) / frame_time  # mean dL/dt over the frame
     nu = beat_cycles_per_sample(geom, loop_mean, rate[None, :])  # (L, K)
+    if method == "nufft":
+        out = np.empty((L, M * Q, N), np.complex64) if workspace is None else workspace.out
+        _synthesize_nufft(b, rx, nu, out, threads)
+        return out.reshape(L, M, Q, N).transpose(1, 2, 0, 3)
     na, nb = _split(N)
     if workspace is None:
         left = np.empty((L, M * Q, K), np.complex64)
@@ -274,6 +300,60 @@ def synthesize(
 
     run_split(loops, L, threads)
     return out.reshape(L, M, Q, N).transpose(1, 2, 0, 3)
+
+
+_NUFFT_LOCAL = threading.local()
+
+
+def _nufft_plan(n_modes: int, n_trans: int):
+    """This thread's finufft type-1 plan (1 thread, isign +1, complex128, eps `NUFFT_EPS`)."""
+    import finufft
+
+    key = (n_modes, n_trans, NUFFT_EPS)
+    plans = getattr(_NUFFT_LOCAL, "plans", None)
+    if plans is None:
+        plans = _NUFFT_LOCAL.plans = {}
+    plan = plans.get(key)
+    if plan is None:
+        plan = plans[key] = finufft.Plan(
+            1, (n_modes,), n_trans=n_trans, eps=NUFFT_EPS, isign=1, dtype="complex128", nthreads=1
+        )
+    return plan
+
+
+def nufft_points(nu: np.ndarray) -> np.ndarray:
+    """theta = 2 pi nu reduced to finufft's [-pi, pi) (float64), nu in cycles per sample."""
+    frac = nu - np.floor(nu + 0.5)  # [-0.5, 0.5)
+    return 2.0 * np.pi * frac
+
+
+def _synthesize_nufft(
+    b: np.ndarray, rx: np.ndarray, nu: np.ndarray, out: np.ndarray, threads: int
+) -> None:
+    """out[l, m Q + q, n] = sum_k b[l, m, k] rx[q, k] exp(j 2 pi nu[l, k] n), n = 0..N-1.
+
+    finufft's type 1 returns f[j] = sum_k c_k exp(+j (j - N/2) theta_k) for j = 0..N-1 (modes
+    -N/2..N/2-1 in increasing order), so the strengths carry exp(j (N/2) theta_k) and f[j] is
+    then the sum at n = j; exp(j n theta_k) = exp(j 2 pi nu_k n) for integer n.
+    """
+    L, M, K = b.shape
+    Q, N = rx.shape[0], out.shape[-1]
+    theta = nufft_points(nu)  # (L, K)
+    shift = np.exp(1j * (N // 2) * theta)  # (L, K) complex128
+
+    def loops(l0: int, l1: int) -> None:
+        plan = _nufft_plan(N, M * Q)
+        strengths = np.empty((M, Q, K), np.complex128)
+        res = np.empty((M * Q, N), np.complex128)
+        rx128 = rx.astype(np.complex128)
+        for l in range(l0, l1):
+            bl = b[l] * shift[l][None, :]  # (M, K) complex128
+            np.multiply(bl[:, None, :], rx128[None, :, :], out=strengths)
+            plan.setpts(np.ascontiguousarray(theta[l]))
+            plan.execute(strengths.reshape(M * Q, K), out=res)
+            out[l] = res
+
+    run_split(loops, L, threads)
 
 
 class ElementPatterns(NamedTuple):

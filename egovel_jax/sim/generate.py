@@ -60,7 +60,7 @@ from ..coloradar.layout import PAPER_SPLITS, SIM_TRUTH_FILE
 from ._blas import single_threaded
 from .calib import CALIB_SEED, element_patterns, ensure_calib, extrinsic_error, simulated_calib
 from .config import SimConfig
-from .fmcw import Receiver, Workspace, element_gains, radar_geometry, synthesize
+from .fmcw import METHODS, Receiver, Workspace, element_gains, radar_geometry, synthesize
 from .imu import (
     HEEL_STRIKES,
     LONGBOARD_VIBRATION,
@@ -128,6 +128,8 @@ class SequenceSimulator:
         calib_seed: the set's calibration seed.
         threads: threads for the frame synthesis (default: up to 2, the cores of the target
             machine); BLAS runs single-threaded inside them. The result does not depend on it.
+        synthesis: `fmcw.synthesize`'s method, "exact" (matrix product) or "nufft" (finufft);
+            None: `fmcw.DEFAULT_METHOD`.
 
     Raises:
         UnknownSequenceError: not a Coloradar sequence name.
@@ -140,8 +142,12 @@ class SequenceSimulator:
         config: SimConfig | None = None,
         calib_seed: int = CALIB_SEED,
         threads: int | None = None,
+        synthesis: str | None = None,
     ):
         config = SimConfig() if config is None else config
+        if synthesis is not None and synthesis not in METHODS:
+            raise ValueError(f"synthesis: expected one of {METHODS}, found {synthesis!r}")
+        self.synthesis = synthesis
         if not config.duration > 0:
             raise ValueError(f"duration: expected > 0 s, found {config.duration}")
         self.name, self.place, self.run = parse_sequence(name)
@@ -306,6 +312,7 @@ class SequenceSimulator:
                 threads=self.threads,
                 conventions=self.config.conventions,
                 element_gain=self.element_gain(fp),
+                method=self.synthesis,
             )
             if self.config.adc_scale != 1.0:  # the gain ahead of the ADC (noise: the receiver)
                 np.multiply(x, np.float32(self.config.adc_scale), out=x)
@@ -324,6 +331,7 @@ class SequenceSimulator:
                 fp.u_rx,
                 conventions=self.config.conventions,
                 element_gain=self.element_gain(fp),
+                method=self.synthesis,
             )
         )
 
