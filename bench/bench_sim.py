@@ -4,7 +4,9 @@
 
 - `synthesis`: `SequenceSimulator(name).adc_frame(i)` (propagation paths, FMCW synthesis of
   every scatterer on the 12 x 16 x 16 x 256 TDM-MIMO frame, receiver errors, noise, int16) for
-  the first `frames` frames of one run per place, in memory;
+  the first `frames` frames of one run per place, in memory, once per synthesis method
+  (`fmcw.METHODS`: "exact", the matrix product, and "nufft", finufft; `frames_per_s` is the
+  default method's, `frames_per_s_by_method` each one's);
 - `write`: `simulate_sequence` of a `duration`-second sequence into a temporary folder (frames,
   IMU, ground truth, truth file, the set's calib), i.e. what `make data` does per sequence.
 
@@ -19,7 +21,7 @@ import tempfile
 import time
 
 from bench import _timing
-from egovel_jax.sim import SequenceSimulator, SimConfig, simulate_sequence
+from egovel_jax.sim import SequenceSimulator, SimConfig, fmcw, simulate_sequence
 
 PLACES = ("outdoors0", "longboard2", "edgar_army5", "ec_hallways0")
 RADAR_RATE_HZ = 5.0
@@ -39,25 +41,32 @@ def run(
         raise ValueError(f"duration: expected > 0 s, found {duration}")
     synthesis = []
     for name in places:
-        sim = SequenceSimulator(name, SimConfig(duration=max(duration, frames / RADAR_RATE_HZ)))
-        n = min(frames, sim.num_frames)
-        sim.adc_frame(0)  # warm-up (workspace allocation, BLAS threads)
-        times, paths = [], []
-        for i in range(n):
-            t0 = time.perf_counter()
-            fp = sim.frame_paths(i)
-            sim.adc_frame(i, fp)
-            times.append(time.perf_counter() - t0)
-            paths.append(fp.num_paths)
-        t = _timing.summarize(times, n, 1, None)
+        cfg = SimConfig(duration=max(duration, frames / RADAR_RATE_HZ))
+        by_method = {}
+        for method in fmcw.METHODS:
+            sim = SequenceSimulator(name, cfg, synthesis=method)
+            n = min(frames, sim.num_frames)
+            sim.adc_frame(0)  # warm-up (workspace allocation, BLAS threads, finufft plans)
+            times, paths = [], []
+            for i in range(n):
+                t0 = time.perf_counter()
+                fp = sim.frame_paths(i)
+                sim.adc_frame(i, fp)
+                times.append(time.perf_counter() - t0)
+                paths.append(fp.num_paths)
+            by_method[method] = _timing.summarize(times, n, 1, None)
+        t = by_method[fmcw.DEFAULT_METHOD]
         synthesis.append(
             {
                 "sequence": sim.name,
                 "frames": n,
                 "mean_paths_per_frame": sum(paths) / n,
+                "method": fmcw.DEFAULT_METHOD,
                 "timing_per_frame": t,
                 "frames_per_s": 1.0 / t.median,
                 "x_real_time": 1.0 / t.median / RADAR_RATE_HZ,
+                "timing_per_frame_by_method": by_method,
+                "frames_per_s_by_method": {m: 1.0 / v.median for m, v in by_method.items()},
             }
         )
     out = {"synthesis": synthesis}
@@ -87,9 +96,10 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     res = _timing.wrap("sim", lambda: run(a.frames, a.duration, tuple(a.places)))
     for s in res["synthesis"]:
+        per = "  ".join(f"{m} {v:6.2f}" for m, v in s["frames_per_s_by_method"].items())
         print(
-            f"{s['sequence']:22s} {s['frames_per_s']:6.2f} frames/s "
-            f"({s['mean_paths_per_frame']:.0f} paths)"
+            f"{s['sequence']:22s} frames/s: {per} "
+            f"(default {s['method']}; {s['mean_paths_per_frame']:.0f} paths)"
         )
     w = res["write"]
     print(f"write {w['sequence']}: {w['frames_per_s']:.2f} frames/s ({w['frames']} frames)")

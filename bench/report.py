@@ -526,23 +526,39 @@ def _sim_section(sim: dict) -> list[str]:
         f"sequence written to disk; the reference is the radar's own 5 frames/s. Load "
         f"{_load(sim)}."
     )
+    # frames/s per synthesis method (exact matrix product, finufft NUFFT); older results
+    # without them have one frames/s column.
+    first = sim["synthesis"][0] if sim["synthesis"] else {}
+    methods = list(first.get("frames_per_s_by_method", {}))
+    if methods:
+        L.append(
+            f"frames/s per synthesis method ({', '.join(methods)}); x real time with the "
+            f"default method ({first.get('method', methods[0])})."
+        )
+    cols = [f"frames/s ({m})" for m in methods] or ["frames/s"]
     L += [
         "",
-        "| sequence | frames | paths/frame | frames/s | x real time |",
-        "|---|---|---|---|---|",
+        f"| sequence | frames | paths/frame | {' | '.join(cols)} | x real time |",
+        "|---|---|---|" + "---|" * len(cols) + "---|",
     ]
     for s in sim["synthesis"]:
+        by = s.get("frames_per_s_by_method", {})
+        fps = [f"{by[m]:.2f}" for m in methods] if methods else [f"{s['frames_per_s']:.2f}"]
         L.append(
             f"| {s['sequence']} (in memory) | {s['frames']} | "
             f"{s['mean_paths_per_frame']:.0f} | "
-            f"{s['frames_per_s']:.2f} | x{s['x_real_time']:.1f} |"
+            f"{' | '.join(fps)} | x{s['x_real_time']:.1f} |"
         )
     wr = sim.get("write")
     if wr:
+        # The written sequence uses the default method: its frames/s go in that column.
+        cells = ["-"] * len(cols)
+        default = first.get("method")
+        cells[methods.index(default) if default in methods else 0] = f"{wr['frames_per_s']:.2f}"
         L.append(
             f"| {wr['sequence']} written ({wr['duration_s']:.1f} s, "
             f"{wr['bytes'] / 1e6:.0f} MB) "
-            f"| {wr['frames']} | - | {wr['frames_per_s']:.2f} | x{wr['x_real_time']:.1f} |"
+            f"| {wr['frames']} | - | {' | '.join(cells)} | x{wr['x_real_time']:.1f} |"
         )
     L.append("")
     return L

@@ -1,4 +1,5 @@
-"""`synthesize(method="nufft")` (finufft type 1 per loop) against the exact matrix product.
+"""The NUFFT syntheses, `synthesize(method="spread")` (the default: spreading shared by the
+channels) and `method="nufft"` (finufft type 1 per loop), against the exact matrix product.
 
 References: a float64 direct sum of the tones sum_k c_k exp(j 2 pi nu_k n) (n = 0..N-1), the
 matrix-product path `synthesize(method="exact")` on random paths and on a whole simulated frame.
@@ -9,7 +10,13 @@ import pytest
 
 from egovel_jax.sim import SequenceSimulator, SimConfig, fmcw
 from egovel_jax.sim.calib import simulated_calib
-from egovel_jax.sim.fmcw import _synthesize_nufft, nufft_points, radar_geometry, synthesize
+from egovel_jax.sim.fmcw import (
+    _synthesize_nufft,
+    _synthesize_spread,
+    nufft_points,
+    radar_geometry,
+    synthesize,
+)
 
 CALIB, _ = simulated_calib()
 GEOM = radar_geometry(CALIB)
@@ -35,8 +42,12 @@ def test_nufft_points_are_in_finufft_range():
     np.testing.assert_allclose(np.exp(1j * th), np.exp(2j * np.pi * nu), atol=1e-12)
 
 
+NUFFTS = {"nufft": _synthesize_nufft, "spread": _synthesize_spread}
+
+
+@pytest.mark.parametrize("method", list(NUFFTS))
 @pytest.mark.parametrize("sign", [+1, -1])
-def test_nufft_tone_sum_equals_direct_sum(rng, sign):
+def test_nufft_tone_sum_equals_direct_sum(rng, sign, method):
     # Tones anywhere in and beyond the band, incl. the edges nu = 0, 1/2 (theta = -pi) and 1.
     k, loops = 9, 3
     nu = rng.uniform(-1.5, 2.5, (loops, k))
@@ -44,11 +55,12 @@ def test_nufft_tone_sum_equals_direct_sum(rng, sign):
     b = (rng.normal(size=(loops, 2, k)) + 1j * rng.normal(size=(loops, 2, k))).astype(np.complex64)
     rx = (rng.normal(size=(3, k)) + 1j * rng.normal(size=(3, k))).astype(np.complex64)
     out = np.empty((loops, 6, N), np.complex64)
-    _synthesize_nufft(b, rx, sign * nu, out, threads=2)
+    NUFFTS[method](b, rx, sign * nu, out, threads=2)
     ref = tone_sum(b.astype(complex), rx.astype(complex), nu)
     err = rel(out, ref)
     if sign == 1:
-        assert err < 1e-6  # float32 output rounding; the transform itself is ~1e-9
+        # finufft: the complex64 output's rounding; spread: its float32 grid and FFT.
+        assert err < (1e-7 if method == "nufft" else 4e-7)
     else:  # exp(-j ...) is a different signal: a flipped sign convention must not pass
         assert err > 0.5
 
@@ -66,14 +78,31 @@ def random_paths(rng, k, speed):
     return pl, amp, u[0], u[1]
 
 
+@pytest.mark.parametrize("method", list(NUFFTS))
 @pytest.mark.parametrize("speed", [0.0, 6.0])
-def test_nufft_synthesis_equals_matrix_product(rng, speed):
+def test_nufft_synthesis_equals_matrix_product(rng, speed, method):
     pl, amp, u_tx, u_rx = random_paths(rng, 40, speed)
     exact = synthesize(GEOM, pl, amp, u_tx, u_rx, method="exact")
-    for threads in (1, 2):
-        x = synthesize(GEOM, pl, amp, u_tx, u_rx, threads=threads, method="nufft")
-        assert x.shape == (M, Q, L, N) and x.dtype == np.complex64
-        assert rel(x, exact) < 1e-6
+    x1 = synthesize(GEOM, pl, amp, u_tx, u_rx, threads=1, method=method)
+    assert x1.shape == (M, Q, L, N) and x1.dtype == np.complex64
+    assert rel(x1, exact) < 1e-6
+    # Loops are independent: the same result with any number of threads.
+    x2 = synthesize(GEOM, pl, amp, u_tx, u_rx, threads=2, method=method)
+    np.testing.assert_array_equal(x2, x1)
+
+
+def test_default_is_a_nufft_and_workspace_reused(rng):
+    assert fmcw.DEFAULT_METHOD == "spread"
+    pl, amp, u_tx, u_rx = random_paths(rng, 30, 3.0)
+    ws = fmcw.Workspace(GEOM, 32)
+    x = synthesize(GEOM, pl, amp, u_tx, u_rx, ws)
+    assert not ws._bufs  # the matrix product's buffers are not allocated for a NUFFT
+    ref = synthesize(GEOM, pl, amp, u_tx, u_rx, method="exact")
+    assert rel(x, ref) < 1e-6
+    np.testing.assert_array_equal(
+        synthesize(GEOM, pl[:3], amp[:3], u_tx[:3], u_rx[:3], ws)[0, 0],
+        synthesize(GEOM, pl[:3], amp[:3], u_tx[:3], u_rx[:3])[0, 0],
+    )
 
 
 def test_unknown_method_is_refused(rng):
@@ -91,7 +120,9 @@ def test_simulated_frame_equal_with_both_methods():
     fp = sims["exact"].frame_paths(1)
     assert fp.num_paths > 500
     xc = {m: s.adc_frame_complex(1, fp) for m, s in sims.items()}
-    assert rel(xc["nufft"], xc["exact"]) < 1e-6
     raw = {m: s.adc_frame(1, fp).astype(np.int32) for m, s in sims.items()}
-    d = np.abs(raw["nufft"] - raw["exact"])
-    assert d.max() <= 2 and d.mean() < 0.01
+    for m in NUFFTS:
+        assert rel(xc[m], xc["exact"]) < 1e-6
+        d = np.abs(raw[m] - raw["exact"])
+        assert d.max() <= 2 and d.mean() < 0.01
+    assert rel(xc["spread"], xc["nufft"]) < 5e-7

@@ -66,14 +66,23 @@ i.e. one batched complex matrix product (L, M*Q, K) @ (L, K, N), which is where 
 F is built by a baby-step/giant-step split n = B a + b of the exponent (two small tables and one
 product), not by N complex exponentials per path.
 
-The same sum is, per loop, a type-1 non-uniform FFT with M*Q transforms sharing the K points
-theta_kl = 2 pi nu_kl: `synthesize(..., method="nufft")` evaluates it with finufft
-(`nufft1d1` plan, n_trans = M*Q, isign +1, double precision, eps `NUFFT_EPS`; the modes
--N/2..N/2-1 finufft returns are shifted to n = 0..N-1 by the factor exp(j (N/2) theta_kl) on the
-strengths). It agrees with the matrix product to the product's own float32 rounding (relative
-difference about 5e-7, tests/test_sim_fmcw_nufft.py), but on 2 cores it is not faster
-(finufft spreads every transform anew; the product runs at BLAS speed), so `DEFAULT_METHOD` is
-the matrix product (docs/simulator.md, "Speed").
+The same sum is, per loop, a type-1 non-uniform FFT: M*Q transforms sharing the K points
+theta_kl = 2 pi nu_kl (reduced to [-pi, pi)), x[mq, l, n] = sum_k c_kmq exp(j n theta_kl),
+n = 0..N-1. Both NUFFT methods evaluate the modes -N/2..N/2-1 and shift them to n = 0..N-1 by
+the factor exp(j (N/2) theta_kl) on the strengths (`_synthesize_nufft`):
+- "spread" (`DEFAULT_METHOD`, `_synthesize_spread`): the kernel weights of each point (an
+  exponential-of-semicircle kernel, `SPREAD_WIDTH` = 9 points on a 2N grid) are computed once
+  for all M*Q channels, so the spreading is one sparse (2N x K) @ dense (K x M*Q) product, then
+  a float32 FFT of the grid per channel and the kernel's Fourier transform divided out. About 3x
+  faster than the matrix product for the whole synthesis at K = 896 on one core;
+- "nufft" (`_synthesize_nufft`): finufft's type-1 plan (n_trans = M*Q, isign +1, double
+  precision, eps `NUFFT_EPS`), kept as an independent check: finufft spreads every transform
+  anew, so on 2 cores it is slower than the matrix product;
+- "exact": the matrix product above, the reference.
+"spread" and "nufft" agree to 1.4e-7 and each with "exact" to 4.5-4.9e-7 relative (frames of
+896 paths before the receiver; the product's own float32 rounding, 3.9e-7 against a float64
+direct sum), at most 1 int16 LSB after it (tests/test_sim_fmcw_nufft.py, docs/simulator.md
+"Speed").
 """
 
 from __future__ import annotations
@@ -88,11 +97,14 @@ from ..coloradar.types import IQ_ORDERS, SPEED_OF_LIGHT, Calib, RadarConventions
 
 C = SPEED_OF_LIGHT
 
-METHODS = ("exact", "nufft")
+METHODS = ("exact", "nufft", "spread")
 # The synthesis `synthesize` runs when given no method (module docstring).
-DEFAULT_METHOD = "exact"
+DEFAULT_METHOD = "spread"
 # finufft's requested relative accuracy for method="nufft" (double precision).
 NUFFT_EPS = 1e-9
+# method="spread": kernel width (grid points) of the exponential-of-semicircle kernel on the
+# 2x oversampled grid (float32; 1.3e-7 relative error against a float64 direct sum).
+SPREAD_WIDTH = 9
 
 
 class RadarGeometry(NamedTuple):
@@ -184,9 +196,23 @@ class Workspace:
     def __init__(self, geom: RadarGeometry, max_paths: int):
         L, M, Q, N = geom.num_loops, geom.num_tx, geom.num_rx, geom.num_samples
         self.max_paths = int(max_paths)
-        self.left = np.empty((L, M * Q, self.max_paths), np.complex64)
-        self.fast = np.empty((L, self.max_paths, N), np.complex64)
+        self._shapes = {"left": (L, M * Q, self.max_paths), "fast": (L, self.max_paths, N)}
+        self._bufs: dict[str, np.ndarray] = {}
         self.out = np.empty((L, M * Q, N), np.complex64)
+
+    def _buf(self, name: str) -> np.ndarray:
+        # Only the matrix product ("exact") needs these two; allocated on first use.
+        if name not in self._bufs:
+            self._bufs[name] = np.empty(self._shapes[name], np.complex64)
+        return self._bufs[name]
+
+    @property
+    def left(self) -> np.ndarray:
+        return self._buf("left")
+
+    @property
+    def fast(self) -> np.ndarray:
+        return self._buf("fast")
 
 
 def synthesize(
@@ -217,8 +243,9 @@ def synthesize(
             Its I/Q order is not applied here but by `Receiver`.
         element_gain: (TX (M, K), RX (Q, K)) complex gains per element and path
             (`element_gains`); None: ideal identical elements and plane waves.
-        method: "exact" (the batched matrix product) or "nufft" (a type-1 NUFFT per loop,
-            finufft, one thread per loop part); None: `DEFAULT_METHOD`.
+        method: "spread" (a type-1 NUFFT per loop with the spreading shared by the channels),
+            "nufft" (the same with finufft, one finufft thread per loop part) or "exact" (the
+            batched matrix product; module docstring); None: `DEFAULT_METHOD`.
 
     Returns:
         (M, Q, L, N) complex64 (tx, rx, chirp, sample), a transposed view of a contiguous
@@ -273,9 +300,10 @@ def synthesize(
     frame_time = geom.slot_offsets[-1] - geom.slot_offsets[0]
     rate = (path_length[:, -1] - path_length[:, 0]) / frame_time  # mean dL/dt over the frame
     nu = beat_cycles_per_sample(geom, loop_mean, rate[None, :])  # (L, K)
-    if method == "nufft":
+    if method in ("nufft", "spread"):
         out = np.empty((L, M * Q, N), np.complex64) if workspace is None else workspace.out
-        _synthesize_nufft(b, rx, nu, out, threads)
+        fn = _synthesize_nufft if method == "nufft" else _synthesize_spread
+        fn(b, rx, nu, out, threads)
         return out.reshape(L, M, Q, N).transpose(1, 2, 0, 3)
     na, nb = _split(N)
     if workspace is None:
@@ -352,6 +380,76 @@ def _synthesize_nufft(
             plan.setpts(np.ascontiguousarray(theta[l]))
             plan.execute(strengths.reshape(M * Q, K), out=res)
             out[l] = res
+
+    run_split(loops, L, threads)
+
+
+class _SpreadKernel:
+    """The exponential-of-semicircle kernel psi(s) = exp(beta (sqrt(1 - (2 s / w)^2) - 1)),
+    |s| <= w / 2 grid points, on an nf = 2 N grid (beta = 2.30 w, finufft's choice for this
+    oversampling), and 1 / psi_hat at the modes n - N/2 (psi_hat(omega) = int psi(s)
+    exp(j omega s) ds by Gauss-Legendre quadrature)."""
+
+    def __init__(self, n: int, width: int):
+        self.n, self.width, self.nf = n, width, 2 * n
+        self.beta = 2.30 * width
+        self.h = 2.0 * np.pi / self.nf
+        half = 0.5 * width
+        xq, wq = np.polynomial.legendre.leggauss(4 * width + 40)
+        s = half * xq
+        psi = np.exp(self.beta * (np.sqrt(1.0 - xq**2) - 1.0))
+        modes = np.arange(n) - n // 2
+        phihat = (half * wq * psi) @ np.cos(np.outer(s, modes * self.h))
+        self.inv_phihat = (1.0 / phihat).astype(np.float32)
+        self.rows = modes % self.nf  # grid FFT index of mode n - N/2
+
+    def weights(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K * w,) grid rows and float32 kernel values of the points theta (K,) (rad)."""
+        w = self.width
+        t = theta / self.h
+        g = np.ceil(t - 0.5 * w)[:, None] + np.arange(w)[None, :]  # (K, w)
+        z = (g - t[:, None]) * (2.0 / w)
+        ker = np.exp(self.beta * (np.sqrt(np.maximum(1.0 - z * z, 0.0)) - 1.0))
+        return (g.astype(np.int64) % self.nf).ravel(), ker.astype(np.float32).ravel()
+
+
+_SPREAD_KERNELS: dict[tuple[int, int], _SpreadKernel] = {}
+
+
+def _synthesize_spread(
+    b: np.ndarray, rx: np.ndarray, nu: np.ndarray, out: np.ndarray, threads: int
+) -> None:
+    """`_synthesize_nufft`'s sum by a type-1 NUFFT whose spreading is shared by the M*Q
+    channels: per loop one sparse (nf x K) kernel matrix S (w values per point, computed once
+    for all channels) times the (K x M*Q) strengths, a float32 FFT of the (nf x M*Q) grid, the
+    N modes -N/2..N/2-1 divided by psi_hat (`_SpreadKernel`). Strengths carry exp(j (N/2)
+    theta) so that mode j - N/2 is sample n = j (`_synthesize_nufft`)."""
+    import scipy.fft
+    import scipy.sparse
+
+    L, M, K = b.shape
+    Q, N = rx.shape[0], out.shape[-1]
+    key = (N, SPREAD_WIDTH)
+    kern = _SPREAD_KERNELS.get(key)
+    if kern is None:
+        kern = _SPREAD_KERNELS[key] = _SpreadKernel(N, SPREAD_WIDTH)
+    theta = nufft_points(nu)  # (L, K)
+    shift = np.exp(1j * (N // 2) * theta).astype(np.complex64)  # (L, K)
+    rx_t = np.ascontiguousarray(rx.T)  # (K, Q)
+    indptr = np.arange(0, K * kern.width + 1, kern.width)
+
+    def loops(l0: int, l1: int) -> None:
+        strengths = np.empty((K, M, Q), np.complex64)
+        for l in range(l0, l1):
+            rows, vals = kern.weights(theta[l])
+            spread = scipy.sparse.csc_matrix((vals, rows, indptr), shape=(kern.nf, K))
+            bl = b[l].T * shift[l][:, None]  # (K, M)
+            np.multiply(bl[:, :, None], rx_t[:, None, :], out=strengths)
+            grid = spread @ strengths.reshape(K, M * Q).view(np.float32)  # (nf, 2 M Q)
+            f = scipy.fft.ifft(grid.view(np.complex64), axis=0, norm="forward")
+            res = f[kern.rows]
+            res *= kern.inv_phihat[:, None]
+            out[l] = res.T
 
     run_split(loops, L, threads)
 
