@@ -176,10 +176,12 @@ def test_chunk_length_is_checked_and_can_be_given(caplog):
     x = ekf.make_filter_inputs(**raw, chunk_steps=7)
     s = _np(x.schedule)
     assert s.slot_dt.shape[1] == 7 and s.interval_frame.size == s.slot_dt.shape[0]
-    # Padding an unchunked schedule to the 3 s tail is logged with its cost.
-    with caplog.at_level("WARNING", logger="egovel_jax.ekf.inputs"):
+    # Padding an unchunked schedule to the 3 s tail is logged with its cost, at debug (the
+    # filter's cost, not the data's; a user's run stays quiet).
+    with caplog.at_level("DEBUG", logger="egovel_jax.ekf.inputs"):
         ekf.make_filter_inputs(**raw, steps_per_interval=UNCHUNKED)
         assert "slots for" in caplog.text and "steps_per_interval" in caplog.text
+        assert all(r.levelname == "DEBUG" for r in caplog.records if "slots for" in r.message)
         caplog.clear()
         ekf.make_filter_inputs(**raw)
         assert "slots for" not in caplog.text
