@@ -166,7 +166,7 @@ def test_fuse_config_refuses_an_unknown_update():
         FuseConfig(update="kalman")
 
 
-@pytest.mark.parametrize("update", ["iekf", "ukf"])
+@pytest.mark.parametrize("update", [pytest.param("iekf", marks=pytest.mark.slow), "ukf"])
 def test_every_update_fuses_an_honest_source(update, monkeypatch):
     """`FuseConfig.update` reaches the filter: the iterated and unscented updates fuse an
     honest source as well as it is (and never worse than the IMU alone), as the EKF does."""

@@ -78,6 +78,7 @@ def assert_same_step(full, micro):
     assert int(sk.step) == int(s1.step) == 1
 
 
+@pytest.mark.slow  # ~50 s on 2 cores; the eval-mode and statistics tests below run in CI
 def test_accumulated_gradient_equals_the_full_batch_gradient_in_training_mode():
     """The real train step (batch norm in training mode): with every microbatch holding the same
     frames, their statistics are the batch's, a frame's loss does not depend on how the batch is
@@ -100,7 +101,10 @@ def _eval_mode_loss(graphdef, objective, params, batch_stats, cube, velocity, we
     return weighted_mean(per_frame, weight), batch_stats
 
 
-@pytest.mark.parametrize("n_real", [BATCH, 5, 3])
+@pytest.mark.parametrize(
+    "n_real",
+    [pytest.param(BATCH, marks=pytest.mark.slow), 5, 3],  # the full batch: ~30 s
+)
 def test_accumulated_gradient_equals_the_full_batch_gradient_with_eval_mode_batch_norm(
     n_real, monkeypatch
 ):
@@ -206,6 +210,7 @@ def test_microbatches_must_divide_the_batch():
     assert I.CONFIGS["paper"].train.batch_size == 128  # the paper's effective batch
 
 
+@pytest.mark.slow  # two short trainings (~20 s); `make test-slow` runs it
 def test_old_run_configs_without_new_fields_load_and_resume(tmp_path):
     """A run written before `microbatches` existed: its config.json lacks the field, which then
     reads as 1 (what it was trained with), so the run loads, resumes and is extended."""
@@ -226,6 +231,7 @@ def test_old_run_configs_without_new_fields_load_and_resume(tmp_path):
     assert longer.epochs_completed == 2
 
 
+@pytest.mark.slow  # a subprocess with 2 host devices, ~50 s
 def test_microbatches_over_two_devices_match_one_device():
     """Microbatch i (rows i, i + k, ...) spans both devices of a 2-device mesh: the losses,
     updated parameters and eval outputs equal the single-device run's."""
