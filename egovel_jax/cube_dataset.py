@@ -43,6 +43,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .dataset import SPLITS, Batch, DatasetError, NormStats, _prefetched
+from .parallel import row_batches
 from .radar import CubeConfig
 
 log = logging.getLogger("egovel_jax.cube_dataset")
@@ -433,8 +434,7 @@ class CubeDataset:
             v = self.norm.normalise_velocity(self.velocity[b]).astype(np.float32)
             return Batch(self.cubes(b), v, b.astype(np.int64))
 
-        chunks = (rows[s : s + batch_size] for s in range(0, rows.size, batch_size))
-        yield from _prefetched((make(b) for b in chunks), self._prefetch)
+        yield from _prefetched((make(b) for b in row_batches(rows, batch_size)), self._prefetch)
 
     def close(self):
         self._file.close()

@@ -42,6 +42,7 @@ from .dataset import target_velocity
 from .ekf import FilterParams
 from .ekf.imu_presets import imu_preset
 from .inference import TrainedModel, load_trained_model, predict
+from .parallel import row_batches
 from .radar import make_cube_fn
 from .source_noise import SourceNoise
 
@@ -141,8 +142,7 @@ def network_predictions(
     bar = tqdm(
         total=seq.num_frames, desc=f"CV-RDCNet {seq.name}", unit="frame", disable=not progress
     )
-    for start in range(0, seq.num_frames, batch_size):
-        idx = list(range(start, min(start + batch_size, seq.num_frames)))
+    for idx in row_batches(np.arange(seq.num_frames), batch_size):
         # The short last batch repeats its last frame up to the full size, so the cube and the
         # network compile once per sequence instead of again for the tail.
         adc = np.stack([seq.adc_frame_raw(i) for i in idx])
@@ -173,8 +173,7 @@ def doppler_lsq_predictions(
     bar = tqdm(
         total=seq.num_frames, desc=f"doppler_lsq {seq.name}", unit="frame", disable=not progress
     )
-    for start in range(0, seq.num_frames, batch_size):
-        idx = list(range(start, min(start + batch_size, seq.num_frames)))
+    for idx in row_batches(np.arange(seq.num_frames), batch_size):
         adc = np.stack([seq.adc_frame_raw(i) for i in idx])
         key, sub = jax.random.split(key)
         est = doppler_lsq(detector(adc), sub)

@@ -232,6 +232,7 @@ def calibrate_from_dataset(
     from .baselines import doppler_lsq
     from .dataset import open_dataset
     from .inference import load_trained_model, predict
+    from .parallel import row_batches
     from .radar import make_detector
 
     model = load_trained_model(run_dir)
@@ -248,8 +249,7 @@ def calibrate_from_dataset(
         key = jax.random.key(0)
         batch = 8
         bar = tqdm(total=rows.size, desc="source noise", unit="frame", disable=not progress)
-        for s in range(0, rows.size, batch):
-            r = rows[s : s + batch]
+        for r in row_batches(rows, batch):
             # Normalised with the run's statistics, as fusion does (the run may have been
             # trained on another dataset than the one its noise is fitted on).
             inv_scale = (1.0 / model.norm.cube_scale).astype(np.float32)[:, None, None]
