@@ -116,6 +116,7 @@ def results():
     }
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_filter_bench_compares_the_same_filter(results, tmp_path):
     r = _check_json(tmp_path, "filter", results["filter"])
     assert r["workload"]["imu_steps"] == 200 and r["workload"]["radar_frames"] == 5

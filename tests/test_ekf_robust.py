@@ -128,6 +128,7 @@ def test_source_is_trusted_again_after_it_recovers(seq):
     assert err.mean() < 0.05
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_gradient_of_the_robust_filter_is_finite(seq):
     z = seq.z.copy()
     z[15, 0] += 4.0

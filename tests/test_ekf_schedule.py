@@ -208,6 +208,7 @@ def test_no_radar_frames_and_all_frames_on_imu_stamps(x64):
     _compare(_np(RUN(params, x, init)), _reference(params, on, init))
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_vmap_over_stacked_sequences_matches_single_runs(x64):
     """Different M, N, J and K, stacked: each row equals its own single run."""
     params = filter_params(jnp.float64, **PARAMS)
@@ -243,6 +244,7 @@ def _log_likelihood(noise, params, inputs, init):
     return ekf.run_filter(p, inputs, init).log_likelihood
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_gradient_through_chunks_matches_unchunked_and_finite_differences(x64):
     raw = realistic(7.0, 7, lead=1.0, trail=1.5, dropout=1.0)
     params = filter_params(jnp.float64, gate_threshold=1e6, **PARAMS)  # no gate decision flips

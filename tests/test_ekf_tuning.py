@@ -41,6 +41,7 @@ def _stack(rng, n, true_sigma):
     return inputs, init, truth
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_gradient_matches_finite_differences(x64, rng):
     inputs, init, truth = _stack(rng, 2, 0.05)
     base = ekf.make_params(measurement_covariance=0.2**2)
@@ -70,6 +71,7 @@ def test_gradient_matches_finite_differences(x64, rng):
             assert float(getattr(g, field)) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_nll_fit_recovers_the_measurement_noise(rng):
     true_sigma = 0.08
     inputs, init, truth = _stack(rng, 4, true_sigma)

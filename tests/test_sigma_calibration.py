@@ -66,6 +66,7 @@ def test_identity_map_and_closed_form(rng):
         sc.SigmaMap.from_dict({**m.to_dict(), "power": [1.0, np.nan, 1.0]})
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_gradient_through_the_filter_matches_finite_differences(x64):
     problem = _problem([0.1, 0.1, 0.1], [0.05, 0.05, 0.05], seeds=(1,), duration=3.0)
 

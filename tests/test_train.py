@@ -169,6 +169,7 @@ def test_range_phase_augmentation_keeps_what_the_label_depends_on(source):
     np.testing.assert_array_equal(rotated, np.asarray(S.random_range_phase(key, cube)))
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_mean_warmup_loss_fits_the_mean_by_squared_error_and_sigma_by_nll(source):
     model = dataclasses.replace(TINY_MODEL, dropout_rate=0.0).with_input_shape(CUBE)
     graphdef, params, stats = S.create_model(model, 0)
@@ -383,6 +384,7 @@ TWO_DEVICE_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_two_device_data_parallel_matches_one_device():
     """Batch split over 2 (forced host) devices, parameters replicated: same losses, same
     updated parameters, same eval outputs as the single-device run in this process."""
