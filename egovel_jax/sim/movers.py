@@ -226,7 +226,7 @@ def spawn_moving(
         return empty_moving()
     fields = {k: [] for k in MovingObjects._fields}
     for i, (model, v, direction, s0, d, crossing) in enumerate(objs):
-        off, rcs, ss, sc, fr, ph, kind, nrm = _OBJECT_MODELS[model](rng, v)
+        points = _OBJECT_MODELS[model](rng, v)
         if route.closed:
             s0 = s0 % route.length
         elif not crossing:
@@ -242,28 +242,8 @@ def spawn_moving(
         else:
             start, vel = np.zeros(3), np.zeros(3)
             fields["follow"].append(True)
-        fields["s0"].append(s0)
-        fields["speed"].append(direction * v)
-        fields["lateral"].append(d)
-        fields["start"].append(start)
-        fields["velocity"].append(vel)
-        fields["kind"].append(KIND[kind])
-        fields["obj"].append(np.full(off.shape[0], i))
-        fields["offset"].append(off)
-        fields["normal"].append(np.zeros_like(off) if nrm is None else nrm)
-        fields["rcs"].append(rcs)
-        fields["phase"].append(rng.uniform(0, 2 * np.pi, off.shape[0]))
-        fields["swing_sin"].append(ss)
-        fields["swing_cos"].append(sc)
-        fields["swing_freq"].append(fr)
-        fields["swing_phase"].append(ph)
-        fields["point_kind"].append(np.full(off.shape[0], KIND[kind], np.int8))
-    per_obj = ("follow", "s0", "speed", "lateral", "start", "velocity", "kind")
-    out = {}
-    for k, v in fields.items():
-        out[k] = np.array(v) if k in per_obj else np.concatenate(v)
-    out["kind"] = out["kind"].astype(np.int8)
-    return MovingObjects(**out)
+        _append_object(fields, rng, i, (s0, direction * v, d, start, vel), points)
+    return _moving_from_fields(fields)
 
 
 class Encounters(NamedTuple):
@@ -361,30 +341,37 @@ def _assemble(rng, route: Route, rows) -> MovingObjects:
     each object's points drawn from `rng` in row order."""
     fields = {k: [] for k in MovingObjects._fields}
     for i, (model, v, follow, s0, speed, d, start, vel) in enumerate(rows):
-        off, rcs, ss, sc, fr, ph, kind, nrm = _OBJECT_MODELS[model](rng, v)
+        points = _OBJECT_MODELS[model](rng, v)
         if follow and route.closed:
             s0 = s0 % route.length
         fields["follow"].append(follow)
-        fields["s0"].append(s0)
-        fields["speed"].append(speed)
-        fields["lateral"].append(d)
-        fields["start"].append(start)
-        fields["velocity"].append(vel)
-        fields["kind"].append(KIND[kind])
-        fields["obj"].append(np.full(off.shape[0], i))
-        fields["offset"].append(off)
-        fields["normal"].append(np.zeros_like(off) if nrm is None else nrm)
-        fields["rcs"].append(rcs)
-        fields["phase"].append(rng.uniform(0, 2 * np.pi, off.shape[0]))
-        fields["swing_sin"].append(ss)
-        fields["swing_cos"].append(sc)
-        fields["swing_freq"].append(fr)
-        fields["swing_phase"].append(ph)
-        fields["point_kind"].append(np.full(off.shape[0], KIND[kind], np.int8))
+        _append_object(fields, rng, i, (s0, speed, d, start, vel), points)
+    return _moving_from_fields(fields)
+
+
+def _append_object(fields: dict, rng, i: int, motion: tuple, points: tuple) -> None:
+    """Append object i: its motion (s0, signed speed, lateral, start, velocity) and its points
+    (an `_OBJECT_MODELS` result), with a random carrier phase per point drawn from `rng`."""
+    off, rcs, ss, sc, fr, ph, kind, nrm = points
+    for name, value in zip(("s0", "speed", "lateral", "start", "velocity"), motion, strict=True):
+        fields[name].append(value)
+    fields["kind"].append(KIND[kind])
+    fields["obj"].append(np.full(off.shape[0], i))
+    fields["offset"].append(off)
+    fields["normal"].append(np.zeros_like(off) if nrm is None else nrm)
+    fields["rcs"].append(rcs)
+    fields["phase"].append(rng.uniform(0, 2 * np.pi, off.shape[0]))
+    fields["swing_sin"].append(ss)
+    fields["swing_cos"].append(sc)
+    fields["swing_freq"].append(fr)
+    fields["swing_phase"].append(ph)
+    fields["point_kind"].append(np.full(off.shape[0], KIND[kind], np.int8))
+
+
+def _moving_from_fields(fields: dict) -> MovingObjects:
+    """Per-object fields as arrays, per-point fields concatenated."""
     per_obj = ("follow", "s0", "speed", "lateral", "start", "velocity", "kind")
-    out = {}
-    for k, v in fields.items():
-        out[k] = np.array(v) if k in per_obj else np.concatenate(v)
+    out = {k: np.array(v) if k in per_obj else np.concatenate(v) for k, v in fields.items()}
     out["kind"] = out["kind"].astype(np.int8)
     out["follow"] = out["follow"].astype(bool)
     return MovingObjects(**out)
