@@ -12,6 +12,7 @@ the release) is optional.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,9 @@ def _number(path: Path, key: str, values: dict[str, list[str]], kind=float):
         if len(raw) != 1:
             raise ValueError
         v = float(raw[0])
+        if not math.isfinite(v):
+            # inf/nan would overflow int() or poison every axis derived from the waveform
+            raise ValueError
         if kind is int:
             if v != int(v):
                 raise ValueError

@@ -195,6 +195,20 @@ def test_mutated_calib_files_raise_only_documented_errors(reader, mutations):
         assert str(path) in str(e)
 
 
+@pytest.mark.parametrize("reader", ["waveform", "antenna", "heatmap"])
+@pytest.mark.parametrize("bad", ["inf", "-inf", "nan", "1e999"])
+def test_non_finite_numbers_in_key_value_files_are_refused(reader, bad):
+    """A non-finite value (found by the fuzz above: int('inf') overflowed) names the file."""
+    lines = VALID[reader].splitlines(keepends=True)
+    j = next(i for i, line in enumerate(lines) if len(line.split()) == 2 and line[0].isalpha())
+    key = lines[j].split()[0]
+    lines[j] = f"{key} {bad}\n"
+    path = _tmpfile("".join(lines))
+    with pytest.raises(DOCUMENTED) as e:
+        READERS[reader](path)
+    assert str(path) in str(e.value)
+
+
 # --- rotations ------------------------------------------------------------------------------------
 
 _OPTS = {"xla_cpu_use_fusion_emitters": False}
