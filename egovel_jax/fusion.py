@@ -40,7 +40,12 @@ from . import coloradar, ekf, groundtruth, metrics, sigma_calibration
 from .coloradar import layout
 from .dataset import target_velocity
 from .ekf import FilterParams
-from .ekf.imu_presets import imu_preset
+from .ekf.imu_presets import (
+    MIN_SAMPLES_FOR_FLOOR,
+    ImuNoisePreset,
+    imu_preset,
+    white_noise_from_data,
+)
 from .inference import TrainedModel, load_trained_model, predict
 from .parallel import row_batches
 from .radar import make_cube_fn
@@ -54,6 +59,9 @@ DATA_INIT_TILT_STD = 0.03
 FILTER_METHODS = ("imu_only", "cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma")
 METHODS = ("cvrdcnet", *FILTER_METHODS)
 CLASSICAL_METHODS = ("doppler_lsq", "doppler_lsq_ekf")
+#: `FuseConfig.imu_noise`: the white densities from the preset raised to the stream's floor, or
+#: the preset alone.
+IMU_NOISE_MODES = ("data", "preset")
 #: The EKF fed the network's Sigma through the run's learned map (`egovel_jax.sigma_calibration`;
 #: only when the run has a `sigma_map.json`).
 CALIBRATED_METHOD = "cvrdcnet_ekf_vm_sigma_cal"
@@ -68,6 +76,9 @@ class FuseConfig:
             first second of measurements; what a user of real data has) or "groundtruth" (the
             paper's setting: the exact state of the first IMU sample).
         imu: the IMU noise preset of the filter (`ekf.imu_presets`, from datasheets).
+        imu_noise: "data" (default): each white density at least what the sequence's own IMU
+            stream shows (`ekf.imu_presets.white_noise_from_data`: vibration and a noisier
+            unit than the preset's raise it); "preset": the datasheet preset alone.
         robust: the robust fusion rules (`ekf.ROBUST_DEFAULTS`: per-axis Huber update, online
             noise scale, source health); False gives the paper's plain EKF with its
             chi-square gate.
@@ -82,6 +93,7 @@ class FuseConfig:
 
     init: str = "data"
     imu: str = "3dm-gx5-25"
+    imu_noise: str = "data"
     robust: bool = True
     fixed_sigma: float | None = None
     network_cov_scale: float | None = None
@@ -98,6 +110,10 @@ class FuseConfig:
                 f"FuseConfig.init: expected 'groundtruth' or 'data', found {self.init!r}"
             )
         imu_preset(self.imu)  # raises on an unknown name, listing the known ones
+        if self.imu_noise not in IMU_NOISE_MODES:
+            raise ValueError(
+                f"FuseConfig.imu_noise: expected one of {IMU_NOISE_MODES}, found {self.imu_noise!r}"
+            )
         for name in ("fixed_sigma", "network_cov_scale"):
             v = getattr(self, name)
             if v is not None and not v > 0:
@@ -235,6 +251,36 @@ class FilterProblem(NamedTuple):
     t0: float  # Unix s of the first IMU sample used; filter stamps are relative to it
 
 
+def imu_noise_model(seq: coloradar.Sequence, cfg: FuseConfig) -> ImuNoisePreset:
+    """The filter's IMU noise model for `seq`: the preset, with its white densities raised to
+    the stream's own floor when `cfg.imu_noise == "data"` (`white_noise_from_data`)."""
+    preset = imu_preset(cfg.imu)
+    if cfg.imu_noise == "preset":
+        return preset
+    imu = seq.imu
+    if imu.timestamps.size < MIN_SAMPLES_FOR_FLOOR:
+        log.warning(
+            "%s: %d IMU samples, fewer than the %d the data floor needs; the %s preset's "
+            "densities are used as they are",
+            seq.name, imu.timestamps.size, MIN_SAMPLES_FOR_FLOOR, preset.name,
+        )  # fmt: skip
+        return preset
+    return preset.with_floor(*white_noise_from_data(imu.timestamps, imu.gyro, imu.accel))
+
+
+def _imu_noise_report(seq: coloradar.Sequence, cfg: FuseConfig) -> dict:
+    """The white densities the filter used, per axis, and where they came from (fuse.json)."""
+    used, preset = imu_noise_model(seq, cfg), imu_preset(cfg.imu)
+    vec = lambda x: [float(v) for v in np.broadcast_to(x, (3,))]  # noqa: E731
+    return {
+        "mode": cfg.imu_noise,
+        "gyro_noise_density": vec(used.gyro_noise_density),
+        "accel_noise_density": vec(used.accel_noise_density),
+        "preset_gyro_noise_density": float(preset.gyro_noise_density),
+        "preset_accel_noise_density": float(preset.accel_noise_density),
+    }
+
+
 def filter_params(
     seq: coloradar.Sequence, cfg: FuseConfig, noise: SourceNoise = DEFAULT_NOISE
 ) -> FilterParams:
@@ -249,7 +295,7 @@ def filter_params(
     )
     scale = noise.network_cov_scale if cfg.network_cov_scale is None else cfg.network_cov_scale
     return ekf.make_params(
-        **imu_preset(cfg.imu).filter_kwargs(),
+        **imu_noise_model(seq, cfg).filter_kwargs(),
         **(ekf.ROBUST_DEFAULTS if cfg.robust else {}),
         R_imu_radar=R_IR,
         p_imu_radar=p_IR,
@@ -599,6 +645,7 @@ def fuse_sequence(
         "run_dir": str(run_dir),
         "config": dataclasses.asdict(cfg),
         "imu_preset": imu_preset(cfg.imu).name,
+        "imu_noise": _imu_noise_report(seq, cfg),
         "conventions": seq.calib.conventions.to_dict(),
         "source_noise": {"origin": noise.origin, **dataclasses.asdict(noise)},
         "methods": summarise(estimates, truth, poses),

@@ -72,10 +72,11 @@ def run_reporting_errors(fn: Callable[[], object]) -> int:
 
 
 def add_filter_arguments(p) -> None:
-    """--init, --imu, --update and --no-robust: the filter settings of fuse and evaluate."""
+    """--init, --imu, --imu-noise, --update and --no-robust: the filter settings of fuse and
+    evaluate (`filter_config` reads them back)."""
     from egovel_jax.ekf import UPDATES
     from egovel_jax.ekf.imu_presets import IMU_PRESETS
-    from egovel_jax.fusion import FuseConfig
+    from egovel_jax.fusion import IMU_NOISE_MODES, FuseConfig
 
     p.add_argument(
         "--init",
@@ -90,6 +91,14 @@ def add_filter_arguments(p) -> None:
         help="IMU noise preset of the filter, from datasheets (default %(default)s)",
     )
     p.add_argument(
+        "--imu-noise",
+        choices=list(IMU_NOISE_MODES),
+        default=FuseConfig.imu_noise,
+        help="white IMU noise of the filter: 'data' raises the preset's densities to the floor "
+        "the sequence's own IMU stream shows (vibration, a noisier unit), 'preset' uses the "
+        "datasheet preset alone (default %(default)s)",
+    )
+    p.add_argument(
         "--update",
         choices=list(UPDATES),
         default=FuseConfig.update,
@@ -101,4 +110,13 @@ def add_filter_arguments(p) -> None:
         dest="robust",
         action="store_false",
         help="the paper's plain EKF (chi-square gate) instead of the robust fusion rules",
+    )
+
+
+def filter_config(a, **fields):
+    """The `FuseConfig` of the arguments `add_filter_arguments` added, plus `fields`."""
+    from egovel_jax.fusion import FuseConfig
+
+    return FuseConfig(
+        init=a.init, imu=a.imu, imu_noise=a.imu_noise, robust=a.robust, update=a.update, **fields
     )

@@ -31,6 +31,7 @@ from egovel_jax.fusion import FuseConfig, fuse_sequence
 from .common import (
     add_filter_arguments,
     ensure_sequence,
+    filter_config,
     require_checkpoint,
     run_reporting_errors,
     setup_logging,
@@ -201,7 +202,7 @@ def main(argv=None) -> int:
                 a.checkpoint,
                 a.out,
                 a.progress,
-                FuseConfig(init=a.init, imu=a.imu, robust=a.robust, update=a.update),
+                filter_config(a),
             )
         )
     )

@@ -19,6 +19,7 @@ from egovel_jax.fusion import FuseConfig, format_table, fuse_sequence
 from .common import (
     add_filter_arguments,
     ensure_sequence,
+    filter_config,
     require_checkpoint,
     run_reporting_errors,
     setup_logging,
@@ -73,13 +74,7 @@ def main(argv=None) -> int:
                 a.seq,
                 a.out,
                 a.checkpoint,
-                FuseConfig(
-                    fixed_sigma=a.fixed_sigma,
-                    init=a.init,
-                    imu=a.imu,
-                    robust=a.robust,
-                    update=a.update,
-                ),
+                filter_config(a, fixed_sigma=a.fixed_sigma),
                 a.progress,
             )
         )

@@ -31,15 +31,15 @@ DURATION = 24.0
 SEQUENCE = "outdoors_run0"
 
 
-def _imu_case(config: SimConfig):
+def _imu_case(config: SimConfig, sequence: str = SEQUENCE):
     """A duck-typed sequence (calib, imu, stamps) and the radar truth, without radar frames."""
-    sim = SequenceSimulator(SEQUENCE, config)
+    sim = SequenceSimulator(sequence, config)
     imu, _ = sim.imu()
     gt, _, _ = sim.groundtruth()
     truth = sim.radar_kinematics(sim.radar_times)
     v_radar = truth.R_world_sensor.transpose(0, 2, 1) @ truth.velocity[..., None]
     seq = types.SimpleNamespace(
-        name=SEQUENCE,
+        name=sequence,
         calib=sim.calib,
         imu=imu,
         radar_timestamps=sim.t0 + sim.radar_times,

@@ -34,6 +34,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 __all__ = [
     "G0",
     "IMU_PRESETS",
@@ -44,6 +46,8 @@ __all__ = [
     "imu_preset",
     "micro_g",
     "milli_g",
+    "white_noise_from_data",
+    "MIN_SAMPLES_FOR_FLOOR",
 ]
 
 #: Standard gravity (m/s^2), the g of datasheets' ug and mg.
@@ -123,6 +127,14 @@ class ImuNoisePreset(NamedTuple):
             "accel_bias_random_walk": self.accel_bias_random_walk,
         }
 
+    def with_floor(self, gyro_density, accel_density) -> ImuNoisePreset:
+        """The preset with each white density at least the given per-axis floor ((3,) arrays:
+        the densities become per axis, as `egovel_jax.ekf.make_params` accepts them)."""
+        return self._replace(
+            gyro_noise_density=np.maximum(self.gyro_noise_density, np.asarray(gyro_density)),
+            accel_noise_density=np.maximum(self.accel_noise_density, np.asarray(accel_density)),
+        )
+
     def init_kwargs(self) -> dict[str, float]:
         """The turn-on bias stds as keyword arguments of `egovel_jax.ekf.init_from_data`."""
         return {"gyro_bias_std": self.gyro_bias_std, "accel_bias_std": self.accel_bias_std}
@@ -194,3 +206,57 @@ def imu_preset(name: str) -> ImuNoisePreset:
     if key not in IMU_PRESETS:
         raise ValueError(f"imu preset: expected one of {sorted(IMU_PRESETS)}, found {name!r}")
     return IMU_PRESETS[key]
+
+
+#: Fewer IMU samples than this give no data floor (`white_noise_from_data` needs a stream).
+MIN_SAMPLES_FOR_FLOOR = 50
+
+
+def white_noise_from_data(timestamps, gyro, accel) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis white-noise densities that an IMU stream itself shows, from its second
+    differences.
+
+    For white noise of density s sampled at f_s, one sample has the standard deviation
+    s sqrt(f_s), and the second difference x[k+1] - 2 x[k] + x[k-1] the standard deviation
+    s sqrt(6 f_s). A platform's motion hardly enters a second difference over 5 ms (a 2 Hz
+    sway of 1 rad/s adds 4e-3 rad/s to it), so its spread is the noise floor of the stream as
+    mounted, vibration included:
+
+        s_i = 1.4826 MAD(x_i[k+1] - 2 x_i[k] + x_i[k-1]) / sqrt(6 f_s),   f_s = 1 / median(dt)
+
+    (MAD: the median absolute deviation, robust to heel strikes and dropped samples). A
+    datasheet's density is a bench figure; on the simulated longboard deck the stream shows
+    tens of times the tactical preset's accelerometer density. Fusion uses max(preset, s_i) per
+    axis (`ImuNoisePreset.with_floor`): the filter is never more confident than the stream
+    allows.
+
+    Args:
+        timestamps: (M,) s, increasing. gyro: (M, 3) rad/s. accel: (M, 3) m/s^2.
+
+    Returns:
+        (gyro density (3,) rad/s/sqrt(Hz), accel density (3,) m/s^2/sqrt(Hz)).
+
+    Raises:
+        ValueError: fewer than `MIN_SAMPLES_FOR_FLOOR` samples, shapes that disagree, or
+            stamps that do not increase.
+    """
+    t = np.asarray(timestamps, np.float64)
+    gyro, accel = np.asarray(gyro, np.float64), np.asarray(accel, np.float64)
+    if t.ndim != 1 or t.size < MIN_SAMPLES_FOR_FLOOR:
+        raise ValueError(
+            f"timestamps: expected at least {MIN_SAMPLES_FOR_FLOOR} IMU samples, found "
+            f"shape {t.shape}"
+        )
+    for name, x in (("gyro", gyro), ("accel", accel)):
+        if x.shape != (t.size, 3):
+            raise ValueError(f"{name}: expected shape ({t.size}, 3), found {x.shape}")
+    dt = float(np.median(np.diff(t)))
+    if not dt > 0:
+        raise ValueError(f"timestamps: expected increasing stamps, found median step {dt} s")
+
+    def density(x):
+        d = x[2:] - 2.0 * x[1:-1] + x[:-2]
+        mad = np.nanmedian(np.abs(d - np.nanmedian(d, axis=0)), axis=0)
+        return 1.4826 * mad * np.sqrt(dt / 6.0)
+
+    return density(gyro), density(accel)
