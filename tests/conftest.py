@@ -15,6 +15,7 @@ take over a second to compile, so the many small eager-op compilations skip the 
 import atexit
 import shutil
 import tempfile
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -41,3 +42,36 @@ def x64():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+# --- xdist: the heaviest files first ------------------------------------------------------------
+
+# `make test` runs two workers with --dist loadfile --no-loadscope-reorder: each file runs on one
+# worker (its module fixtures once), files handed out in collection order. These files take
+# 30-190 s each on 2 cores (measured with --durations=0), so they are collected first, longest
+# first, and the many short files fill in around them; unlisted files keep their usual order.
+HEAVY_FIRST = (
+    "tests/test_pipeline.py",
+    "tests/test_ekf.py",
+    "tests/test_sigma_calibration.py",
+    "tests/faults/test_fault_training.py",
+    "tests/test_train.py",
+    "tests/test_fusion_matrix.py",
+    "tests/test_ekf_updates.py",
+    "tests/test_train_microbatch.py",
+    "tests/test_bench.py",
+    "tests/test_nn_model.py",
+    "tests/test_conventions.py",
+    "tests/test_ekf_optimized.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {path: i for i, path in enumerate(HEAVY_FIRST)}
+    root = Path(config.rootpath)
+
+    def key(item):
+        rel = Path(item.fspath).relative_to(root).as_posix()
+        return rank.get(rel, len(HEAVY_FIRST))
+
+    items.sort(key=key)  # stable: the order within a file, and among the others, is kept
