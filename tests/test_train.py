@@ -2,10 +2,6 @@
 
 import dataclasses
 import json
-import os
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -13,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from two_devices import two_device_data_parallel_check
 
 from egovel_jax import dataset as D
 from egovel_jax import inference as I
@@ -371,34 +368,12 @@ def test_cli_parses_typed_arguments_and_checks_data(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-TWO_DEVICE_SCRIPT = textwrap.dedent(
-    """
-    import json, sys, jax, numpy as np
-    jax.config.update("jax_numpy_dtype_promotion", "strict")
-    jax.config.update("jax_numpy_rank_promotion", "raise")
-    from egovel_jax import inference as I, train as T
-    assert jax.device_count() == 2, jax.devices()
-    run = I.RunConfig.from_dict(json.loads(sys.argv[1]))
-    print("RESULT" + json.dumps(T.data_parallel_check(run, jax.devices())))
-    """
-)
-
-
 @pytest.mark.slow  # 20-60 s on 2 cores: run by `make test-slow`
 def test_two_device_data_parallel_matches_one_device():
     """Batch split over 2 (forced host) devices, parameters replicated: same losses, same
     updated parameters, same eval outputs as the single-device run in this process."""
     one = T.data_parallel_check(TINY, jax.devices()[:1])
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", TWO_DEVICE_SCRIPT, json.dumps(TINY.to_dict())], env=env,
-        capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1],
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
-    two = json.loads(line[len("RESULT") :])
+    two = two_device_data_parallel_check(TINY)
     assert one["devices"] == 1 and two["devices"] == 2
     assert two["batch_shards"] == 2 and two["params_replicated"]
     np.testing.assert_allclose(two["losses"], one["losses"], rtol=1e-5)

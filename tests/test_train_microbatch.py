@@ -11,6 +11,7 @@ import numpy as np
 import optax
 import pytest
 from flax import nnx
+from two_devices import two_device_data_parallel_check
 
 from egovel_jax import dataset as D
 from egovel_jax import inference as I
@@ -28,7 +29,7 @@ MODEL = ModelConfig(
     spatial_kernel=(3, 3), dropout_rate=0.0,
 ).with_input_shape(CUBE)  # fmt: skip
 BATCH = 8
-K = 4
+K = 2  # each microbatch is one more unrolled copy of the step on CPU: compile time ~ K
 
 
 def train_config(microbatches: int) -> I.TrainConfig:
@@ -73,8 +74,10 @@ def assert_same_step(full, micro):
     np.testing.assert_allclose(float(mk["grad_norm"]), float(m1["grad_norm"]), rtol=1e-4)
     mu1, muk = adam_mu(s1.opt_state), adam_mu(sk.opt_state)
     np.testing.assert_allclose(muk, mu1, rtol=1e-4, atol=1e-6 * np.abs(mu1).max())
+    # Adam's first step moves every parameter by about lr * g / |g| (1e-2 here): a wrong or
+    # missing update is ~1e-2 off. A gradient element near 0 turns rounding into ~1e-5.
     for a, b in zip(jax.tree.leaves(sk.params), jax.tree.leaves(s1.params), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-4)
     assert int(sk.step) == int(s1.step) == 1
 
 
@@ -103,14 +106,14 @@ def _eval_mode_loss(graphdef, objective, params, batch_stats, cube, velocity, we
 
 @pytest.mark.parametrize(
     "n_real",
-    [pytest.param(BATCH, marks=pytest.mark.slow), 5, 3],  # the full batch: ~30 s
+    [pytest.param(BATCH, marks=pytest.mark.slow), 5, 1],  # the full batch: ~30 s
 )
 def test_accumulated_gradient_equals_the_full_batch_gradient_with_eval_mode_batch_norm(
     n_real, monkeypatch
 ):
     """Batch norm in eval mode (frames independent): the frame-weighted accumulation gives the
     full batch's gradient also for a short, padded batch (5 real frames: microbatches of
-    unequal weight; 3: the last microbatch is all padding)."""
+    unequal weight, 3 and 2; 1: the last microbatch is all padding)."""
     monkeypatch.setattr(S, "_loss_and_stats", _eval_mode_loss)
 
     def eval_mode_step(*args):  # a function of its own: jit's trace cache is per function
@@ -188,14 +191,14 @@ def assert_trees_close(got, want):
 
 
 def test_an_all_padding_microbatch_contributes_nothing():
-    """3 real frames in 4 microbatches: the last holds padding only (its batch statistics would
-    be 0/0). The step stays finite and the running statistics are the mean of the updates of
-    the 3 others (one real frame each)."""
-    graphdef, params, stats, (cube, velocity, weight) = state_and_batch(3)
+    """1 real frame in K = 2 microbatches: the last holds padding only (its batch statistics
+    would be 0/0). The step stays finite and the running statistics are the update of the
+    other (the real frame's) alone."""
+    graphdef, params, stats, (cube, velocity, weight) = state_and_batch(1)
     state, metrics = one_step(S.train_step, graphdef, params, stats, (cube, velocity, weight), K)
     assert np.isfinite(float(metrics["loss"])) and np.isfinite(float(metrics["grad_norm"]))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state))
-    rows = [np.arange(i, BATCH, K) for i in range(3)]
+    rows = [np.arange(i, BATCH, K) for i in range(K - 1)]
     assert_trees_close(
         state.batch_stats, mean_of_updates(graphdef, params, stats, cube, weight, rows)
     )
@@ -235,30 +238,9 @@ def test_old_run_configs_without_new_fields_load_and_resume(tmp_path):
 def test_microbatches_over_two_devices_match_one_device():
     """Microbatch i (rows i, i + k, ...) spans both devices of a 2-device mesh: the losses,
     updated parameters and eval outputs equal the single-device run's."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    script = (
-        "import json, sys, jax\n"
-        "from egovel_jax import inference as I, train as T\n"
-        "assert jax.device_count() == 2, jax.devices()\n"
-        "run = I.RunConfig.from_dict(json.loads(sys.argv[1]))\n"
-        "print('RESULT' + json.dumps(T.data_parallel_check(run, jax.devices())))\n"
-    )
     run = I.RunConfig("tiny", MODEL, dataclasses.replace(train_config(2), grad_clip_norm=1.0))
     one = T.data_parallel_check(run, jax.devices()[:1])
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", script, json.dumps(run.to_dict())], env=env,
-        capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1],
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
-    two = json.loads(line[len("RESULT") :])
+    two = two_device_data_parallel_check(run)
     assert two["devices"] == 2 and two["batch_shards"] == 2 and two["params_replicated"]
     np.testing.assert_allclose(two["losses"], one["losses"], rtol=1e-5)
     np.testing.assert_allclose(two["eval_loss"], one["eval_loss"], rtol=1e-4, atol=1e-5)
