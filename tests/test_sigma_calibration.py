@@ -93,18 +93,21 @@ def test_fit_makes_an_overconfident_source_consistent_in_the_filter():
 
     What the likelihood recovers is the R the *filter* needs: with the datasheet IMU model the
     prior H P H^T already explains part of each innovation, so the fitted sigma lands below the
-    error's own 0.12 (measured 0.072-0.078 for x, y; the objective is flat between 0.06 and
+    error's own 0.12 (measured 0.072-0.11 for x, y; the objective is flat between 0.06 and
     0.12 on these 120 frames). What must hold: the innovations become much more consistent
     (mean NIS towards 3 from far above), x and y grow by more than 2x, z stays near its honest
     value."""
     true_sigma, claimed = np.array([0.12, 0.12, 0.05]), np.array([0.03, 0.03, 0.05])
     problem = _problem(true_sigma, claimed)
     start = sc.SigmaMap.identity(floor=1e-3)
-    fitted, history = sc.fit_sigma_map(problem, start, sc.FitConfig(steps=120, fit_power=False))
+    # 40 Adam steps of 0.15 travel as far in log sigma as 120 of 0.05 (the fit keeps the best
+    # map seen), at a third of the steps' time (the step compiles once either way).
+    config = sc.FitConfig(steps=40, learning_rate=0.15, fit_power=False)
+    fitted, history = sc.fit_sigma_map(problem, start, config)
     assert min(history) < history[0] - 0.5
     sigma_fit = np.sqrt(np.diagonal(np.asarray(sc.apply_map(
         fitted, jnp.asarray(np.diag(claimed**2), jnp.float32)))))  # fmt: skip
     assert np.all(sigma_fit[:2] > 2 * claimed[:2]) and abs(sigma_fit[2] - 0.05) < 0.02
     nis_before, nis_after = sc.filter_nis(start, problem), sc.filter_nis(fitted, problem)
-    # Measured 8.55 -> 4.21 (3 is consistent): the likelihood's optimum also weighs log det S.
+    # Measured 8.55 -> 3.0-4.2 (3 is consistent): the likelihood's optimum also weighs log det S.
     assert nis_before > 6.0 and abs(nis_after - 3.0) < 0.5 * abs(nis_before - 3.0)
