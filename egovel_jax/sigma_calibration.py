@@ -178,16 +178,22 @@ def consistency(cov: np.ndarray, mean: np.ndarray, truth: np.ndarray) -> dict:
             "nees_mean": float(np.mean(nees)), "frames": int(ok.sum())}  # fmt: skip
 
 
-def filter_nis(m: SigmaMap, problem: CalibrationProblem) -> float:
-    """Mean NIS of the applied frames under map `m` (3 for a consistent filter)."""
-
+@jax.jit
+def _filter_nis_sums(m: SigmaMap, problem: CalibrationProblem):
+    # Module-level and jitted once: the map is an argument, not a closure, so the before and
+    # after reports of `calibrate_run` share one compilation.
     def one(inputs, init):
         mapped = inputs._replace(radar_covariance=apply_map(m, inputs.radar_covariance))
         out = ekf.run_filter(problem.params, mapped, init)
         applied = out.radar_applied.astype(out.radar_nis.dtype)
         return jnp.sum(out.radar_nis * applied), jnp.sum(applied)
 
-    nis, n = jax.jit(jax.vmap(one))(problem.inputs, problem.init)
+    return jax.vmap(one)(problem.inputs, problem.init)
+
+
+def filter_nis(m: SigmaMap, problem: CalibrationProblem) -> float:
+    """Mean NIS of the applied frames under map `m` (3 for a consistent filter)."""
+    nis, n = _filter_nis_sums(m, problem)
     return float(np.sum(nis) / max(float(np.sum(n)), 1.0))
 
 
