@@ -24,7 +24,9 @@ Layout of the file (format "egovel_jax cube dataset", version 1):
 Faults: every sequence is simulated into its own part file (`<out>.parts/<k>.h5`, written under
 a temporary name and renamed when complete), so a killed build keeps every finished sequence and
 a rerun simulates only the missing ones; the final file is assembled under a temporary name and
-renamed, and only then are the parts removed.
+renamed, and only then are the parts removed. A stopped build (Ctrl-C, SIGTERM, a worker's
+error) terminates its worker processes at once; the temporary files a killed worker leaves are
+removed by the next build.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ import json
 import logging
 import os
 import shutil
+import signal
+import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -183,23 +187,63 @@ def _interleaved(jobs: list) -> list:
     return sorted(jobs, key=lambda j: position[j[0]])
 
 
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_temporaries(parts: Path) -> list[Path]:
+    """Delete the `.<part>.<pid>.tmp` files of workers that no longer run (a killed build's):
+    a part is only ever written under its worker's PID and renamed when complete."""
+    removed = []
+    for tmp in parts.glob(".*.tmp"):
+        pid = tmp.name.rsplit(".", 2)[-2]
+        if not (pid.isdigit() and _process_alive(int(pid))):
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
 def _run_jobs(jobs, workers: int, bar) -> None:
+    """Run the jobs, in `workers` spawned processes when > 1.
+
+    A stopped build stops its workers at once: Ctrl-C, a worker's error and SIGTERM (turned
+    into SystemExit while the jobs run) terminate the pool, where leaving it would keep
+    orphaned simulators running to the end of their sequences. Finished parts are kept.
+    """
     if workers <= 1:
         for job in jobs:
             bar.update(_simulate_part(job)[1])
         return
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     saved = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
     os.environ.update({k: "1" for k in saved})  # each worker one BLAS thread (spawn inherits)
+    on_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm) if on_main else None
+    pool = mp.get_context("spawn").Pool(workers)
     try:
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            for future in as_completed([pool.submit(_simulate_part, j) for j in jobs]):
-                bar.update(future.result()[1])  # re-raises a worker's exception here
+        for _, frames in pool.imap_unordered(_simulate_part, jobs):  # re-raises worker errors
+            bar.update(frames)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
     finally:
+        pool.join()
+        if on_main:
+            signal.signal(signal.SIGTERM, previous)
         for k, v in saved.items():
             os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+
+
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit(128 + signum)
 
 
 def simulate_cube_dataset(
@@ -237,6 +281,8 @@ def simulate_cube_dataset(
         raise ValueError(f"plan: unknown split names {sorted(unknown)}, expected {SPLITS}")
     parts = out_path.with_name(out_path.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
+    for tmp in _remove_stale_temporaries(parts):
+        log.info("%s: removed %s, left by a stopped build", parts, tmp.name)
     _check_free_space(out_path, plan, cube_config)
     jobs = [(k, p, parts / f"{k:05d}.h5", cube_config, batch) for k, p in enumerate(plan)]
     jobs = _interleaved(jobs)

@@ -63,6 +63,8 @@ HEAVY_FIRST = (
     "tests/test_nn_model.py",
     "tests/test_conventions.py",
     "tests/test_ekf_optimized.py",
+    "tests/faults/test_fault_cube_build.py",
+    "tests/test_imu_noise_floor.py",
 )
 
 
