@@ -3,6 +3,7 @@ stop with it, nothing half-written survives, and the next build finishes from th
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -14,10 +15,11 @@ import pytest
 
 from egovel_jax import cube_dataset as cd
 
+PLAN = {"train_frames": 40, "val_frames": 10, "duration": 2.0, "seed": 5}  # build and rerun
 BUILD = """
-import sys
+import json, sys
 from egovel_jax import cube_dataset as cd
-plan = cd.training_plan(train_frames=40, val_frames=10, duration=2.0, seed=5)
+plan = cd.training_plan(**json.loads(sys.argv[2]))
 cd.simulate_cube_dataset(sys.argv[1], plan, workers=2, progress=False)
 """
 
@@ -48,7 +50,9 @@ def _wait_for(condition, timeout: float, what: str):
 def test_sigterm_stops_the_workers_and_the_next_build_finishes(tmp_path):
     out = tmp_path / "cubes.h5"
     parts = out.with_name(out.name + ".parts")
-    proc = subprocess.Popen([sys.executable, "-c", BUILD, str(out)], env=os.environ.copy())
+    proc = subprocess.Popen(
+        [sys.executable, "-c", BUILD, str(out), json.dumps(PLAN)], env=os.environ.copy()
+    )
     try:
         # Both simulators at work: a part is being written under a worker's PID.
         _wait_for(lambda: list(parts.glob(".*.tmp")), 120.0, "a worker's temporary part")
@@ -61,7 +65,7 @@ def test_sigterm_stops_the_workers_and_the_next_build_finishes(tmp_path):
     # The workers went with the build (they used to run on as orphans to their sequence's end).
     _wait_for(lambda: not any(cd._process_alive(p) for p in workers), 10.0, "workers to exit")
     assert not out.exists()
-    plan = cd.training_plan(train_frames=40, val_frames=10, duration=2.0, seed=5)
+    plan = cd.training_plan(**PLAN)
     kept = sorted(parts.glob("*.h5"))
     cd.simulate_cube_dataset(out, plan, workers=1, progress=False)
     assert not parts.exists() and not list(tmp_path.rglob(".*tmp"))
