@@ -180,10 +180,11 @@ def doppler_lsq_predictions(
     Returns:
         mean (N, 3) and covariance (N, 3, 3), NaN where the estimator reports failure.
     """
-    from .baselines import doppler_lsq
+    from .baselines import detector_config, doppler_lsq
     from .radar import make_detector
 
     detector = make_detector(seq.calib)
+    config = detector_config(2.0 * seq.calib.waveform.max_unambiguous_velocity)
     key = jax.random.key(seed)
     means, covs = [], []
     bar = tqdm(
@@ -192,7 +193,7 @@ def doppler_lsq_predictions(
     for idx in row_batches(np.arange(seq.num_frames), batch_size):
         adc = np.stack([seq.adc_frame_raw(i) for i in idx])
         key, sub = jax.random.split(key)
-        est = doppler_lsq(detector(adc), sub)
+        est = doppler_lsq(detector(adc), sub, config)
         means.append(np.asarray(est.velocity, np.float64))
         covs.append(np.asarray(est.covariance, np.float64))
         bar.update(len(idx))

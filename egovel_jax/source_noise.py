@@ -229,7 +229,7 @@ def calibrate_from_dataset(
     import jax
     from tqdm.auto import tqdm
 
-    from .baselines import doppler_lsq
+    from .baselines import detector_config, doppler_lsq
     from .dataset import open_dataset
     from .inference import load_trained_model, predict
     from .parallel import row_batches
@@ -246,6 +246,7 @@ def calibrate_from_dataset(
         truth = ds.velocity[rows].astype(np.float64)
         net_m, net_c, lsq_m, lsq_c = [], [], [], []
         detector = make_detector(ds.calib) if classical else None
+        lsq_config = detector_config(2.0 * ds.calib.waveform.max_unambiguous_velocity)
         key = jax.random.key(0)
         batch = 8
         bar = tqdm(total=rows.size, desc="source noise", unit="frame", disable=not progress)
@@ -258,7 +259,7 @@ def calibrate_from_dataset(
             net_c.append(c)
             if detector is not None:
                 key, sub = jax.random.split(key)
-                est = doppler_lsq(detector(ds.read_adc(r)), sub)
+                est = doppler_lsq(detector(ds.read_adc(r)), sub, lsq_config)
                 lsq_m.append(np.asarray(est.velocity, np.float64))
                 lsq_c.append(np.asarray(est.covariance, np.float64))
             bar.update(r.size)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from egovel_jax.baselines import DopplerLsqConfig, doppler_lsq
+from egovel_jax.baselines import DopplerLsqConfig, detector_config, doppler_lsq
 from egovel_jax.coloradar.types import SPEED_OF_LIGHT
 from egovel_jax.radar import adc_to_range_doppler, ti_cascade_calib, virtual_array_positions
 from egovel_jax.radar.detection import (
@@ -350,3 +350,32 @@ def test_moving_sensor_static_scene_velocity_from_detections(detector):
     np.testing.assert_allclose(np.asarray(est.velocity), v_sensor, atol=0.05)
     sigma = np.sqrt(np.diag(np.asarray(est.covariance)))
     assert np.all(sigma < 0.05) and np.all(sigma > 0)
+
+
+def test_fast_sensor_needs_the_detectors_wrap_and_detector_config_applies_it(detector):
+    """At longboard speed most radial speeds fold: the folded fit fails, detector_config's
+    unfolding (the TDM wrap test's k) recovers the velocity."""
+    scene_rng = np.random.default_rng(6)
+    v_sensor = np.array([4.6, 0.3, -0.1])  # v_max is about 2 m/s
+    targets = []
+    for _ in range(40):
+        u = unit(scene_rng.uniform(-50, 50), scene_rng.uniform(-30, 30))
+        targets.append(
+            (scene_rng.uniform(1.5, 14.0), float(-u @ v_sensor), u, scene_rng.uniform(0.1, 0.4))
+        )
+    cloud = detector(jnp.asarray(synth_frame(targets, 1.0, scene_rng)))
+    assert int(cloud.valid.sum()) >= 20 and np.any(np.asarray(cloud.doppler_wrap) != 0)
+    folded_fit = doppler_lsq(cloud, jax.random.key(0), DopplerLsqConfig())
+    assert not bool(folded_fit.valid) or np.abs(folded_fit.velocity - v_sensor).max() > 0.5
+    period = float(detector.prep.velocity_period)
+    est = doppler_lsq(cloud, jax.random.key(0), detector_config(period))
+    assert bool(est.valid)
+    np.testing.assert_allclose(np.asarray(est.velocity), v_sensor, atol=0.05)
+
+
+def test_detector_config_defaults_and_bad_period():
+    assert DopplerLsqConfig().min_snr_db == -np.inf  # CFAR decides (DopplerLsqConfig docstring)
+    cfg = detector_config(3.99, refits=2)
+    assert cfg.unwrap == "detection" and cfg.velocity_period == 3.99 and cfg.refits == 2
+    with pytest.raises(ValueError, match="velocity_period"):
+        detector_config(0.0)

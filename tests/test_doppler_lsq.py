@@ -112,7 +112,8 @@ def test_fewer_than_three_valid_points_is_a_failure_not_a_number(rng):
     # The filters count: 20 points, but only two above the SNR floor and in range.
     snr = np.full(20, 0.0)
     snr[:2] = 20.0
-    est = doppler_lsq(cloud_of(pos, vr, snr_db=snr), jax.random.key(0))
+    snr_cut = DopplerLsqConfig(min_snr_db=5.0)
+    est = doppler_lsq(cloud_of(pos, vr, snr_db=snr), jax.random.key(0), snr_cut)
     assert int(est.num_points) == 2 and int(est.status) == STATUS_TOO_FEW_POINTS
     near = pos / np.linalg.norm(pos, axis=1, keepdims=True) * 0.1  # inside min_range 0.25 m
     est = doppler_lsq(cloud_of(near, vr), jax.random.key(0))
@@ -203,7 +204,7 @@ def test_field_of_view_and_snr_filters_drop_points(rng):
     junk_vr = rng.uniform(-2, 2, 40)
     snr = np.concatenate([np.full(60, 20.0), np.full(30, 20.0), np.full(10, 1.0)])
     cloud = cloud_of(np.concatenate([pos, junk]), np.concatenate([vr, junk_vr]), snr_db=snr)
-    est = doppler_lsq(cloud, jax.random.key(0))
+    est = doppler_lsq(cloud, jax.random.key(0), DopplerLsqConfig(min_snr_db=5.0))
     assert int(est.num_points) == 60
     assert not np.any(mask_of(est, 100)[60:])
     np.testing.assert_allclose(np.asarray(est.velocity), v, atol=1e-4)

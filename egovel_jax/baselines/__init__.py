@@ -1,6 +1,6 @@
 """Classical baselines: REVE-style Doppler RANSAC + least-squares ego-velocity (docs/design.md §8).
 
-Public API: `DopplerLsqConfig`, `EgoVelocityEstimate`, `doppler_lsq`, `ransac_hypotheses` and
+Public API: `DopplerLsqConfig`, `EgoVelocityEstimate`, `doppler_lsq`, `detector_config`, `ransac_hypotheses` and
 the `STATUS_*` codes (see `egovel_jax.baselines.doppler_lsq`); the point clouds come from
 `egovel_jax.radar.detection`.
 """
@@ -13,6 +13,7 @@ from .doppler_lsq import (
     STATUS_TOO_FEW_POINTS,
     DopplerLsqConfig,
     EgoVelocityEstimate,
+    detector_config,
     doppler_lsq,
     ransac_hypotheses,
 )
@@ -25,6 +26,7 @@ __all__ = [
     "STATUS_TOO_FEW_POINTS",
     "DopplerLsqConfig",
     "EgoVelocityEstimate",
+    "detector_config",
     "doppler_lsq",
     "ransac_hypotheses",
 ]

@@ -9,7 +9,8 @@ along unit direction u_i (sensor frame) with radial velocity v_r,i (receding pos
 v the sensor's linear velocity in its own frame. Moving objects and clutter violate it and
 are rejected as outliers. Steps, per frame:
 
-1. Filters: range in [min_range, max_range], SNR >= min_snr_db, |azimuth| <= max_azimuth_deg
+1. Filters: range in [min_range, max_range], SNR >= min_snr_db (off by default: CFAR decides,
+   see `DopplerLsqConfig`), |azimuth| <= max_azimuth_deg
    and |elevation| <= max_elevation_deg (azimuth = atan2(y, x), elevation =
    atan2(z, sqrt(x^2 + y^2))), the cloud's own validity mask. Fewer than 3 points left:
    failure.
@@ -34,12 +35,14 @@ are rejected as outliers. Steps, per frame:
 A failed frame has `valid = False`, NaN velocity and covariance, an empty inlier mask and a
 `status` code saying why; it never carries a number that looks like an estimate.
 
-Aliasing: the cascade board folds radial speeds into +-v_max (about 2 m/s). By default the
-folded speeds are used as they are, so fast motion breaks the model (as the RIO rows of the
-paper's Table II show on the longboard sequences). `unwrap` offers two documented, opt-in
+Aliasing: the cascade board folds radial speeds into +-v_max (about 2 m/s). A bare
+`DopplerLsqConfig()` uses the folded speeds as they are, so fast motion breaks the model (as
+the RIO rows of the paper's Table II show on the longboard sequences). `unwrap` offers two
 unfoldings: "detection" adds `doppler_wrap * velocity_period` (the wrap the detector chose by
 its TDM-MIMO consistency test), "prior" picks, per point, the wrap that brings v_r closest to
 `-u^T v_prior` for a caller-supplied prior velocity (e.g. a filter's prediction).
+`detector_config(velocity_period)` is the configuration for `radar.make_detector`'s clouds,
+with "detection" on; fusion, the noise fit and evaluation use it.
 
 Implementation: all JAX (jit, vmap over frames). RANSAC uses a fixed number of hypotheses
 from a PRNG key, scored together as one (N, H) residual matrix; triples are drawn without
@@ -93,12 +96,17 @@ def ransac_hypotheses(
 class DopplerLsqConfig:
     """Settings of the REVE-style estimator (static under jit; hashable).
 
-    Defaults follow REVE's published configuration where it has one (min range 0.25 m, 5 dB
-    SNR, +-60 degree azimuth and elevation, zero-velocity threshold 0.05 m/s with 25 %
-    allowed outliers, RANSAC p = 0.9999 and e = 0.4, inlier threshold 0.15 m/s, condition
-    number 1000). `sigma_zero_velocity` = 0.01 m/s and `refits` = 1 are this project's
-    choices. `min_snr_db` refers to `PointCloud.snr_db`, the per-channel SNR of the
-    range-Doppler cell (before the 192-channel coherent gain of direction finding).
+    Defaults follow REVE's published configuration where it has one (min range 0.25 m,
+    +-60 degree azimuth and elevation, zero-velocity threshold 0.05 m/s with 25 % allowed
+    outliers, RANSAC p = 0.9999 and e = 0.4, inlier threshold 0.15 m/s, condition number
+    1000). `sigma_zero_velocity` = 0.01 m/s and `refits` = 1 are this project's choices.
+
+    SNR: REVE drops points under 5 dB of the single-chip radar's point cloud. `min_snr_db`
+    refers to `PointCloud.snr_db`, the SNR of the range-Doppler cell of the non-coherent map
+    averaged over 192 channels, where CFAR already holds its false-alarm rate at a per-channel
+    SNR of about -6 dB. A 5 dB cut there keeps only the strongest 25-40 % of the detections: on
+    the simulated longboard runs it left 3-5 points in most frames, and half of them failed.
+    So the default is no cut (-inf); CFAR decides.
 
     Attributes:
         min_range, max_range: m.
@@ -123,7 +131,7 @@ class DopplerLsqConfig:
 
     min_range: float = 0.25
     max_range: float = float("inf")
-    min_snr_db: float = 5.0
+    min_snr_db: float = float("-inf")
     max_azimuth_deg: float = 60.0
     max_elevation_deg: float = 60.0
     zero_velocity_threshold: float = 0.05
@@ -388,6 +396,22 @@ def _estimate_frame(cloud: PointCloud, key: jax.Array, config: DopplerLsqConfig)
         condition_number=jnp.where(at_rest | ~any_hypothesis, nan, cond).astype(jnp.float32),
         status=status,
     )
+
+
+def detector_config(velocity_period: float, **fields) -> DopplerLsqConfig:
+    """The configuration for the clouds of `radar.make_detector`: unfolded by its wrap test.
+
+    The detector picks each point's wrap count k by the TDM-MIMO consistency test on redundant
+    virtual elements (`PointCloud.doppler_wrap`); "detection" adds `k * velocity_period` to the
+    folded radial velocity. On the simulated longboard runs (3-6 m/s against v_max = 2 m/s)
+    98.8 % of the static points got the right k, and the fit went from off by 3.7 m/s in x to
+    2 cm/s (median), with no change on the walks.
+
+    Args:
+        velocity_period: 2 v_max of the radar, m/s (`2 * calib.waveform.max_unambiguous_velocity`).
+        **fields: further `DopplerLsqConfig` fields.
+    """
+    return DopplerLsqConfig(unwrap="detection", velocity_period=float(velocity_period), **fields)
 
 
 @partial(jax.jit, static_argnames="config")
