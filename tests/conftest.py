@@ -5,7 +5,8 @@ exposed to: a complex array cast to real (dropping the imaginary part) and a (N,
 broadcast that quietly produces an (N, N) array.
 
 Compiling, not running, is most of the suite's time. The session gets a persistent compilation
-cache in a fresh folder, which tests/faults also hands to its subprocesses: a process that
+cache in a fresh folder, shared by the xdist workers, which tests/faults also hands to its
+subprocesses: a process that
 compiles a program that this process or another one already compiled (the tiny network's
 training step: compiled here, then by each training subprocess) loads the executable instead.
 It is XLA's same binary, so results are bit-identical. This process stores only programs that
@@ -13,6 +14,7 @@ take over a second to compile, so the many small eager-op compilations skip the 
 """
 
 import atexit
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -25,9 +27,16 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 # A fresh folder per session: nothing carries over between runs, so a run's timings and results
-# never depend on an earlier one. Set before anything compiles (JAX reads it once).
-COMPILATION_CACHE = tempfile.mkdtemp(prefix="egovel-jax-tests-xla-")
-atexit.register(shutil.rmtree, COMPILATION_CACHE, ignore_errors=True)
+# never depend on an earlier one. Set before anything compiles (JAX reads it once). Under xdist
+# the controller loads this file before it starts its workers, which inherit the folder through
+# the environment and share it (a program one worker compiled, the other loads); the
+# process that made the folder removes it.
+_CACHE_ENV = "EGOVEL_JAX_TEST_XLA_CACHE"
+COMPILATION_CACHE = os.environ.get(_CACHE_ENV) or ""
+if not Path(COMPILATION_CACHE or ".missing").is_dir():
+    COMPILATION_CACHE = tempfile.mkdtemp(prefix="egovel-jax-tests-xla-")
+    os.environ[_CACHE_ENV] = COMPILATION_CACHE
+    atexit.register(shutil.rmtree, COMPILATION_CACHE, ignore_errors=True)
 jax.config.update("jax_compilation_cache_dir", COMPILATION_CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
