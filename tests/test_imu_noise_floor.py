@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_fusion_matrix import _assert_never_hurts, _imu_case, _source
+from fusion_cases import _assert_never_hurts, _imu_case, _source
 
 from egovel_jax.ekf.imu_presets import (
     MIN_SAMPLES_FOR_FLOOR,
