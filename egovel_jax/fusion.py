@@ -282,6 +282,18 @@ def _imu_noise_report(seq: coloradar.Sequence, cfg: FuseConfig) -> dict:
     }
 
 
+def network_inflation(seq: coloradar.Sequence, noise: SourceNoise) -> np.ndarray:
+    """(3, 3) factors sqrt(f_i f_j) on the network's R and Sigma, f = max(1, tau_i / dt): its
+    errors' correlation time over the sequence's median radar frame interval
+    (`SourceNoise.network_inflation`; 1 where the noise file has no correlation fit)."""
+    t = np.asarray(seq.radar_timestamps, np.float64)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else np.nan
+    if not (np.isfinite(dt) and dt > 0):
+        return np.ones((3, 3))
+    f = np.sqrt(noise.network_inflation(dt))
+    return f[:, None] * f[None, :]
+
+
 def filter_params(
     seq: coloradar.Sequence, cfg: FuseConfig, noise: SourceNoise = DEFAULT_NOISE
 ) -> FilterParams:
@@ -290,7 +302,7 @@ def filter_params(
     the fixed-R mode)."""
     R_IR, p_IR = imu_radar_extrinsics(seq.calib)
     fixed = (
-        np.diag(noise.network_variance)
+        np.diag(noise.network_variance) * network_inflation(seq, noise)
         if cfg.fixed_sigma is None
         else cfg.fixed_sigma**2 * np.eye(3)
     )
@@ -444,6 +456,12 @@ def run_methods(
     }
     runs = {name: inputs for name in params}
     runs["imu_only"] = inputs._replace(radar_valid=np.zeros_like(np.asarray(inputs.radar_valid)))
+    # The network's correlated errors (fixed R: in filter_params); the map's output likewise.
+    inflation = network_inflation(seq, noise)[None]  # (1, 3, 3) over the frames
+    net_cov_in = jnp.asarray(inputs.radar_covariance)
+    runs["cvrdcnet_ekf_vm_sigma"] = inputs._replace(
+        radar_covariance=net_cov_in * jnp.asarray(inflation, net_cov_in.dtype)
+    )
     if sigma_map is not None:
         from .sigma_calibration import apply_map
 
@@ -451,7 +469,9 @@ def run_methods(
             network_cov_scale=base.network_cov_scale * 0.0 + 1.0
         )
         mapped = apply_map(sigma_map, jnp.asarray(inputs.radar_covariance, jnp.float32))
-        runs[CALIBRATED_METHOD] = inputs._replace(radar_covariance=mapped)
+        runs[CALIBRATED_METHOD] = inputs._replace(
+            radar_covariance=mapped * jnp.asarray(inflation, mapped.dtype)
+        )
     start_source = "groundtruth" if cfg.init == "groundtruth" else "cvrdcnet"
     if classical is not None:
         classical = (classical[0], noise.calibrate_lsq(classical[1]))
@@ -648,7 +668,12 @@ def fuse_sequence(
         "imu_preset": imu_preset(cfg.imu).name,
         "imu_noise": _imu_noise_report(seq, cfg),
         "conventions": seq.calib.conventions.to_dict(),
-        "source_noise": {"origin": noise.origin, **dataclasses.asdict(noise)},
+        "source_noise": {
+            "origin": noise.origin,
+            **dataclasses.asdict(noise),
+            # per-axis factor on the network's R and Sigma for its correlated errors
+            "network_inflation": [float(x) for x in np.diag(network_inflation(seq, noise))],
+        },
         "methods": summarise(estimates, truth, poses),
         # How far the pose-derived target itself is from the scoring target (zero on real
         # data, where the two are the same): the floor under every method's mae_poses.

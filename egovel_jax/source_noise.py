@@ -15,6 +15,17 @@ is right as it comes:
   residuals within 1 sigma (found with `scipy.optimize.brentq`), frames off by more than
   `LSQ_GROSS` (failures such as Doppler folding, which the robust filter handles) left out.
 
+- A network's error is not white: a wrong forward speed persists for seconds (on the simulated
+  longboard validation run its lag-1 autocorrelation in x is 0.95). The filter takes every
+  measurement's error as independent, so such a source counts many times over, the state locks
+  onto its bias and, through the turns, carries it into the other axes. For a stationary error
+  with autocorrelation rho_k the mean of n consecutive errors has variance
+  sigma^2 tau / n, tau = 1 + 2 sum_k rho_k (the integrated correlation time, in frames), so
+  tau sigma^2 is the white-noise variance with the same information. `network_correlation_time`
+  (s, per axis) is tau measured on runs of consecutive validation frames (`correlation_time`);
+  fusion multiplies the network's R and Sigma by max(1, tau / frame interval) per axis
+  (`SourceNoise.network_inflation`).
+
 These are fitted on our validation data and so are only right on data like it; the filter's
 online noise scale and source-health rules (`egovel_jax.ekf.ROBUST_DEFAULTS`) handle the rest.
 `calibrate_from_dataset` writes `source_noise.json` into a run directory, which fusion reads.
@@ -41,6 +52,8 @@ ONE_SIGMA = 0.6826894921370859
 LSQ_FLOOR = 0.02
 #: m/s: Doppler-LSQ residuals beyond it are failures, left out of the covariance fit.
 LSQ_GROSS = 1.0
+#: Frames: the longest lag summed into a correlation time (also at most half the shortest run).
+MAX_CORRELATION_LAG = 25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +65,8 @@ class SourceNoise:
         network_cov_scale: s, multiplies the network's Sigma in `cvrdcnet_ekf_vm_sigma`.
         lsq_sigma_scale: (3,) k_i, per-axis factor on Doppler LSQ's standard deviations.
         lsq_floor: m/s, f, added in quadrature to Doppler LSQ's standard deviations.
+        network_correlation_time: (3,) s, the integrated correlation time of the network's
+            errors per axis (0: white, no inflation).
         origin: where the numbers come from ("default" when not fitted).
         report: coverage and frame counts of the fit.
     """
@@ -60,8 +75,19 @@ class SourceNoise:
     network_cov_scale: float = 1.0
     lsq_sigma_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     lsq_floor: float = LSQ_FLOOR
+    network_correlation_time: tuple[float, float, float] = (0.0, 0.0, 0.0)
     origin: str = "default"
     report: dict = dataclasses.field(default_factory=dict)
+
+    def network_inflation(self, frame_interval: float) -> np.ndarray:
+        """(3,) per-axis factor max(1, tau / frame_interval) on the network's variances at a
+        radar frame interval (s): the white-noise equivalent of its correlated errors."""
+        if not (np.isfinite(frame_interval) and frame_interval > 0):
+            raise ValueError(
+                f"frame_interval: expected a positive number of s, found {frame_interval}"
+            )
+        tau = np.asarray(self.network_correlation_time, np.float64)
+        return np.maximum(1.0, tau / frame_interval)
 
     def calibrate_lsq(self, cov: np.ndarray) -> np.ndarray:
         """(N, 3, 3) Doppler-LSQ covariances -> K Sigma K + f^2 I (NaN rows stay NaN)."""
@@ -94,6 +120,10 @@ class SourceNoise:
                 network_cov_scale=float(d["network_cov_scale"]),
                 lsq_sigma_scale=tuple(float(x) for x in d["lsq_sigma_scale"]),
                 lsq_floor=float(d["lsq_floor"]),
+                # files written before the correlation fit: white errors, no inflation
+                network_correlation_time=tuple(
+                    float(x) for x in d.get("network_correlation_time", (0.0, 0.0, 0.0))
+                ),
                 origin=str(d["origin"]),
                 report=dict(d.get("report", {})),
             )
@@ -120,6 +150,54 @@ def fit_network(mean: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> tuple[n
     r = mean[ok] - truth[ok]
     nis = np.einsum("ni,ni->n", r, np.linalg.solve(cov[ok], r[..., None])[..., 0])
     return np.mean(r * r, axis=0), float(np.median(nis) / chi2.median(3))
+
+
+def correlation_time(
+    residuals: np.ndarray,
+    runs: np.ndarray,
+    frame_interval: float,
+    max_lag: int = MAX_CORRELATION_LAG,
+) -> np.ndarray:
+    """Per-axis integrated correlation time (s) of errors over runs of consecutive frames.
+
+    rho_k = <e_t e_t+k> / <e_t^2>, pooled over the runs (pairs within one run only; errors
+    not de-meaned: a bias that persists through a run is exactly the correlation that
+    matters), tau = 1 + 2 sum_k rho_k over k = 1.. up to the first rho_k <= 0 (Geyer's initial
+    positive sequence) and at most `max_lag` and half the shortest run; times frame_interval.
+
+    Args:
+        residuals: (N, 3) estimate minus truth, frames of one run consecutive and in order;
+            rows with a NaN are dropped with their pairs.
+        runs: (N,) run label of each row.
+        frame_interval: s between consecutive frames.
+    """
+    e = np.asarray(residuals, np.float64)
+    runs = np.asarray(runs)
+    if e.ndim != 2 or e.shape[1] != 3 or runs.shape != (e.shape[0],):
+        raise ValueError(f"residuals (N, 3) and runs (N,): found {e.shape} and {runs.shape}")
+    if not (np.isfinite(frame_interval) and frame_interval > 0):
+        raise ValueError(f"frame_interval: expected a positive number of s, found {frame_interval}")
+    groups = [e[runs == r] for r in np.unique(runs)]
+    shortest = min(len(g) for g in groups)
+    lags = min(int(max_lag), shortest // 2)
+    if lags < 1:
+        raise ValueError(f"runs: expected runs of at least 2 frames, the shortest has {shortest}")
+
+    def mean_product(k):
+        prods = [g[: len(g) - k] * g[k:] for g in groups]
+        prods = np.concatenate([p[np.all(np.isfinite(p), axis=1)] for p in prods])
+        return prods.mean(axis=0)
+
+    var = mean_product(0)
+    tau = np.ones(3)
+    alive = var > 0
+    for k in range(1, lags + 1):
+        rho = np.where(alive, mean_product(k) / np.where(var > 0, var, 1.0), 0.0)
+        alive &= rho > 0
+        tau += np.where(alive, 2.0 * rho, 0.0)
+        if not alive.any():
+            break
+    return tau * float(frame_interval)
 
 
 def lsq_coverage(k: float, r: np.ndarray, var: np.ndarray, floor: float) -> float:
@@ -166,17 +244,25 @@ def _coverage(mean, cov, truth) -> list[float]:
     return [float(x) for x in np.mean(r <= sig, axis=0)]
 
 
-def fit_source_noise(network, lsq=None, *, origin: str, floor: float = LSQ_FLOOR) -> SourceNoise:
+def fit_source_noise(
+    network, lsq=None, *, origin: str, floor: float = LSQ_FLOOR, runs=None, frame_interval=None
+) -> SourceNoise:
     """Fit both models from (mean, cov, truth) triples of the validation frames.
 
     Args:
         network: (mean (N, 3), cov (N, 3, 3), truth (N, 3)) of the network.
         lsq: the same for Doppler LSQ (NaN rows: failed frames), or None to keep its defaults.
         origin: recorded in the result (e.g. the dataset file and split).
+        runs, frame_interval: (N,) run labels of consecutive frames and the s between them,
+            to fit `network_correlation_time`; None: errors taken as white.
     """
     variance, scale = fit_network(*network)
+    tau = np.zeros(3)
+    if runs is not None:
+        tau = correlation_time(network[0] - network[2], runs, frame_interval)
     report = {
         "network_frames": int(_finite_rows(*network).sum()),
+        "network_correlation_frames": [float(x) for x in tau / (frame_interval or 1.0)],
         "network_coverage_1sigma_before": _coverage(*network),
         "network_coverage_1sigma_after": _coverage(network[0], network[1] * scale, network[2]),
     }
@@ -207,9 +293,40 @@ def fit_source_noise(network, lsq=None, *, origin: str, floor: float = LSQ_FLOOR
         network_cov_scale=scale,
         lsq_sigma_scale=tuple(float(x) for x in k),
         lsq_floor=floor,
+        network_correlation_time=tuple(float(x) for x in tau),
         origin=origin,
         report=report,
     )
+
+
+def _consecutive_blocks(rows, sequence_id, frame_index, max_frames: int):
+    """(rows, run labels): per sequence, its centred block of at most max_frames / sequences
+    rows; a gap in frame_index starts a new run."""
+    seqs = np.unique(sequence_id[rows])
+    per = max(2, int(max_frames) // max(len(seqs), 1))
+    picked, labels, next_label = [], [], 0
+    for s in seqs:
+        r = rows[sequence_id[rows] == s]
+        r = r[np.argsort(frame_index[r])]
+        start = max(0, (r.size - per) // 2)
+        r = r[start : start + per]
+        run = next_label + np.cumsum(np.r_[0, np.diff(frame_index[r]) != 1])
+        picked.append(r)
+        labels.append(run)
+        next_label = int(run[-1]) + 1
+    rows, labels = np.concatenate(picked), np.concatenate(labels)
+    order = np.argsort(rows, kind="stable")  # HDF5 reads want increasing rows
+    if np.any(np.diff(frame_index[rows[order]])[np.diff(labels[order]) == 0] != 1):
+        raise ValueError("dataset: a sequence's frames are not stored in frame order")
+    return rows[order], labels[order]
+
+
+def _frame_interval(timestamps: np.ndarray, runs: np.ndarray) -> float:
+    """Median s between consecutive frames within the runs."""
+    gaps = np.concatenate([np.diff(timestamps[runs == r]) for r in np.unique(runs)])
+    if gaps.size == 0 or not np.isfinite(np.median(gaps)) or np.median(gaps) <= 0:
+        raise ValueError("source noise: no two consecutive frames to measure the frame interval")
+    return float(np.median(gaps))
 
 
 def calibrate_from_dataset(
@@ -223,8 +340,9 @@ def calibrate_from_dataset(
 ) -> SourceNoise:
     """Fit `SourceNoise` on a dataset split with the run's best model; write it into run_dir.
 
-    Frames are taken evenly over the split (at most `max_frames`), the targets are the
-    dataset's. Doppler LSQ runs on the same raw ADC frames.
+    Each sequence of the split gives one centred block of consecutive frames (at most
+    `max_frames` in all), so that the network's error correlation can be measured; the targets
+    are the dataset's. Doppler LSQ runs on the same raw ADC frames.
     """
     import jax
     from tqdm.auto import tqdm
@@ -240,10 +358,9 @@ def calibrate_from_dataset(
         rows = ds.split_rows[split]
         if rows.size == 0:
             raise ValueError(f"{dataset_path}: split {split!r} is empty; nothing to fit on")
-        rows = rows[
-            np.unique(np.linspace(0, rows.size - 1, min(max_frames, rows.size)).astype(int))
-        ]
+        rows, runs = _consecutive_blocks(rows, ds.sequence_id, ds.frame_index, max_frames)
         truth = ds.velocity[rows].astype(np.float64)
+        frame_interval = _frame_interval(ds.timestamp[rows], runs)
         net_m, net_c, lsq_m, lsq_c = [], [], [], []
         detector = make_detector(ds.calib) if classical else None
         lsq_config = detector_config(2.0 * ds.calib.waveform.max_unambiguous_velocity)
@@ -266,7 +383,13 @@ def calibrate_from_dataset(
         bar.close()
     network = (np.concatenate(net_m).astype(np.float64), np.concatenate(net_c), truth)
     lsq = (np.concatenate(lsq_m), np.concatenate(lsq_c), truth) if classical else None
-    noise = fit_source_noise(network, lsq, origin=f"{Path(dataset_path).name}:{split}")
+    noise = fit_source_noise(
+        network,
+        lsq,
+        origin=f"{Path(dataset_path).name}:{split}",
+        runs=runs,
+        frame_interval=frame_interval,
+    )
     path = noise.save(run_dir)
     log.info("wrote %s: %s", path, noise.report)
     return noise

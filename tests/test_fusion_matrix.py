@@ -21,8 +21,9 @@ import numpy as np
 import pytest
 from fusion_cases import DURATION, _assert_never_hurts, _imu_case, _source
 
-from egovel_jax.fusion import FuseConfig, run_methods
+from egovel_jax.fusion import FuseConfig, run_methods, summarise
 from egovel_jax.sim import SimConfig
+from egovel_jax.source_noise import SourceNoise, correlation_time
 
 IMU_CASES = {
     "tactical": SimConfig(duration=DURATION),
@@ -127,3 +128,38 @@ def test_every_update_fuses_an_honest_source(update, monkeypatch):
     _assert_never_hurts(summary, (("cvrdcnet_ekf_vm_sigma", "cvrdcnet"),), f"tactical/{update}")
     mae = np.asarray(summary["cvrdcnet_ekf_vm_sigma"]["mae"])
     assert np.all(mae <= 1.1 * np.asarray(summary["cvrdcnet"]["mae"])), mae
+
+
+def test_a_source_with_correlated_errors_counts_once_per_correlation_time():
+    """A network whose forward-speed error persists (AR(1), rho 0.97 per 0.2 s frame, sigma
+    1 m/s: what ours does on the longboard): with the correlation time fitted on a validation
+    draw, its R and Sigma are inflated by tau / dt and the fused x error is less than half that
+    of a white-noise fit, within the bound; the white fit follows the source."""
+    seq, truth = _imu_case(IMU_CASES["tactical"])
+    n = truth.shape[0]
+    dt = float(np.median(np.diff(seq.radar_timestamps)))
+    rng = np.random.default_rng(1)
+
+    def source():
+        x = np.zeros(n)
+        x[0] = rng.normal()
+        for t in range(1, n):
+            x[t] = 0.97 * x[t - 1] + rng.normal() * np.sqrt(1 - 0.97**2)
+        err = np.stack([x, rng.normal(0, 0.1, n), rng.normal(0, 0.1, n)], axis=1)
+        return truth + err, np.broadcast_to(np.diag([1.0, 0.01, 0.01]), (n, 3, 3)).copy()
+
+    val_mean, _ = source()
+    variance = tuple(np.mean((val_mean - truth) ** 2, axis=0))
+    tau = correlation_time(val_mean - truth, np.zeros(n), dt)
+    assert tau[0] / dt > 20 and tau[1] / dt < 2
+    mean, cov = source()
+    maes = {}
+    for name, tau_used in (("white", (0.0, 0.0, 0.0)), ("fitted", tuple(tau))):
+        noise = SourceNoise(network_variance=variance, network_correlation_time=tau_used)
+        summary = summarise(run_methods(seq, mean, cov, truth, FuseConfig(), noise=noise), truth)
+        maes[name] = summary
+    pairs = (("cvrdcnet_ekf_vm", "cvrdcnet"), ("cvrdcnet_ekf_vm_sigma", "cvrdcnet"))
+    _assert_never_hurts(maes["fitted"], pairs, "correlated")
+    for fused, _ in pairs:
+        fitted_x, white_x = maes["fitted"][fused]["mae"][0], maes["white"][fused]["mae"][0]
+        assert fitted_x < 0.5 * white_x, (fused, fitted_x, white_x)

@@ -240,3 +240,10 @@ def test_source_noise_is_fitted_and_reported(pipeline):
     assert fuse["config"]["init"] == "data" and fuse["imu_preset"] == "3dm-gx5-25"
     assert fuse["conventions"]["array_phase_sign"] == 1
     assert fuse["methods"]["doppler_lsq_ekf"]["filter"]["frames_applied"] > 10
+    # the network's error correlation, fitted on the validation run's consecutive frames
+    tau = np.asarray(noise.network_correlation_time)
+    assert tau.shape == (3,) and np.all(tau >= 0.19)  # at least one frame of 0.2 s
+    dt = 0.2
+    np.testing.assert_allclose(
+        fuse["source_noise"]["network_inflation"], np.maximum(1.0, tau / dt), rtol=1e-3
+    )

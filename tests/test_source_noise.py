@@ -11,6 +11,7 @@ from egovel_jax.source_noise import (
     LSQ_FLOOR,
     ONE_SIGMA,
     SourceNoise,
+    correlation_time,
     fit_lsq,
     fit_network,
     fit_source_noise,
@@ -87,3 +88,58 @@ def test_too_few_good_lsq_frames_keep_the_uncalibrated_covariance(rng, caplog):
         noise.lsq_sigma_scale == (1.0, 1.0, 1.0) and "at least 10" in noise.report["lsq_not_fitted"]
     )
     assert "not fitted" in caplog.text
+
+
+# --- correlated network errors ------------------------------------------------------------------
+
+
+def _ar1(rng, runs, length, rho, sigma):
+    """(runs * length, 3) stationary AR(1) errors, rho per axis, and the run labels."""
+    rho, sigma = np.asarray(rho, float), np.asarray(sigma, float)
+    e = np.zeros((runs, length, 3))
+    e[:, 0] = rng.normal(0, 1, (runs, 3)) * sigma
+    for t in range(1, length):
+        e[:, t] = rho * e[:, t - 1] + rng.normal(0, 1, (runs, 3)) * sigma * np.sqrt(1 - rho**2)
+    return e.reshape(-1, 3), np.repeat(np.arange(runs), length)
+
+
+def test_correlation_time_of_ar1_errors_matches_the_closed_form(rng):
+    """tau = 1 + 2 sum_{k<=K} rho^k (here K = 25 frames), times the frame interval."""
+    rho = np.array([0.8, 0.5, 0.0])
+    e, runs = _ar1(rng, 20, 1000, rho, [1.0, 0.2, 0.1])
+    tau = correlation_time(e, runs, frame_interval=0.2)
+    k = np.arange(1, 26)
+    expected = 1 + 2 * (rho[:, None] ** k).sum(axis=1)  # 8.98, 3.0, 1.0 frames
+    np.testing.assert_allclose(tau / 0.2, expected, rtol=0.1)
+    # pairs never cross runs: two runs of opposite constant bias are correlated within each
+    bias = np.repeat([[1.0, 0, 0], [-1.0, 0, 0]], 40, axis=0) + rng.normal(0, 0.1, (80, 3))
+    tau = correlation_time(bias, np.repeat([0, 1], 40), frame_interval=1.0)
+    assert tau[0] > 30 and tau[1] < 2 and tau[2] < 2
+
+
+def test_correlation_time_rejects_bad_input():
+    with pytest.raises(ValueError, match="frame_interval"):
+        correlation_time(np.zeros((10, 3)), np.zeros(10), 0.0)
+    with pytest.raises(ValueError, match=r"residuals \(N, 3\) and runs"):
+        correlation_time(np.zeros((10, 3)), np.zeros(9), 0.2)
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        correlation_time(np.zeros((3, 3)), np.arange(3), 0.2)
+
+
+def test_inflation_is_tau_over_the_frame_interval_and_old_files_read_as_white(tmp_path, rng):
+    noise = SourceNoise(network_correlation_time=(2.0, 0.5, 0.0))
+    np.testing.assert_allclose(noise.network_inflation(0.2), [10.0, 2.5, 1.0])
+    np.testing.assert_allclose(noise.network_inflation(0.1), [20.0, 5.0, 1.0])  # 10 Hz data
+    with pytest.raises(ValueError, match="frame_interval"):
+        noise.network_inflation(float("nan"))
+    e, runs = _ar1(rng, 4, 60, [0.9, 0.0, 0.0], [0.5, 0.1, 0.1])
+    truth = rng.normal(0, 1, e.shape)
+    net = (truth + e, np.broadcast_to(np.eye(3) * 0.04, (e.shape[0], 3, 3)).copy(), truth)
+    fitted = fit_source_noise(net, origin="test", runs=runs, frame_interval=0.2)
+    assert fitted.network_correlation_time[0] > 5 * 0.2 and fitted.report["network_frames"] == 240
+    fitted.save(tmp_path)
+    assert SourceNoise.load(tmp_path) == fitted
+    old = json.loads((tmp_path / "source_noise.json").read_text())
+    del old["network_correlation_time"]  # written before the correlation fit
+    (tmp_path / "source_noise.json").write_text(json.dumps(old))
+    np.testing.assert_allclose(SourceNoise.load(tmp_path).network_inflation(0.2), 1.0)

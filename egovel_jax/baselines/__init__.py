@@ -1,8 +1,8 @@
 """Classical baselines: REVE-style Doppler RANSAC + least-squares ego-velocity (docs/design.md §8).
 
-Public API: `DopplerLsqConfig`, `EgoVelocityEstimate`, `doppler_lsq`, `detector_config`, `ransac_hypotheses` and
-the `STATUS_*` codes (see `egovel_jax.baselines.doppler_lsq`); the point clouds come from
-`egovel_jax.radar.detection`.
+Public API: `DopplerLsqConfig`, `EgoVelocityEstimate`, `doppler_lsq`, `detector_config`,
+`ransac_hypotheses` and the `STATUS_*` codes (see `egovel_jax.baselines.doppler_lsq`); the
+point clouds come from `egovel_jax.radar.detection`.
 """
 
 from .doppler_lsq import (
