@@ -243,7 +243,9 @@ def test_source_noise_is_fitted_and_reported(pipeline):
     # the network's error correlation, fitted on the validation run's consecutive frames
     tau = np.asarray(noise.network_correlation_time)
     assert tau.shape == (3,) and np.all(tau >= 0.19)  # at least one frame of 0.2 s
-    dt = 0.2
+    from egovel_jax import coloradar
+
+    dt = np.median(np.diff(coloradar.open_sequence(root / "outdoors_run0").radar_timestamps))
     np.testing.assert_allclose(
         fuse["source_noise"]["network_inflation"], np.maximum(1.0, tau / dt), rtol=1e-3
     )
