@@ -282,15 +282,20 @@ def _imu_noise_report(seq: coloradar.Sequence, cfg: FuseConfig) -> dict:
     }
 
 
-def network_inflation(seq: coloradar.Sequence, noise: SourceNoise) -> np.ndarray:
-    """(3, 3) factors sqrt(f_i f_j) on the network's R and Sigma, f = max(1, tau_i / dt): its
+def source_inflation(
+    seq: coloradar.Sequence, noise: SourceNoise, source: str = "network"
+) -> np.ndarray:
+    """(3, 3) factors sqrt(f_i f_j) on a source's covariance, f = max(1, tau_i / dt): its
     errors' correlation time over the sequence's median radar frame interval
-    (`SourceNoise.network_inflation`; 1 where the noise file has no correlation fit)."""
+    (`SourceNoise.network_inflation`, or `lsq_inflation` for source="lsq"; 1 where the noise
+    file has no correlation fit)."""
+    if source not in ("network", "lsq"):
+        raise ValueError(f"source: expected 'network' or 'lsq', found {source!r}")
     t = np.asarray(seq.radar_timestamps, np.float64)
     dt = float(np.median(np.diff(t))) if t.size > 1 else np.nan
     if not (np.isfinite(dt) and dt > 0):
         return np.ones((3, 3))
-    f = np.sqrt(noise.network_inflation(dt))
+    f = np.sqrt(noise.lsq_inflation(dt) if source == "lsq" else noise.network_inflation(dt))
     return f[:, None] * f[None, :]
 
 
@@ -302,7 +307,7 @@ def filter_params(
     the fixed-R mode)."""
     R_IR, p_IR = imu_radar_extrinsics(seq.calib)
     fixed = (
-        np.diag(noise.network_variance) * network_inflation(seq, noise)
+        np.diag(noise.network_variance) * source_inflation(seq, noise)
         if cfg.fixed_sigma is None
         else cfg.fixed_sigma**2 * np.eye(3)
     )
@@ -457,7 +462,7 @@ def run_methods(
     runs = {name: inputs for name in params}
     runs["imu_only"] = inputs._replace(radar_valid=np.zeros_like(np.asarray(inputs.radar_valid)))
     # The network's correlated errors (fixed R: in filter_params); the map's output likewise.
-    inflation = network_inflation(seq, noise)[None]  # (1, 3, 3) over the frames
+    inflation = source_inflation(seq, noise)[None]  # (1, 3, 3) over the frames
     net_cov_in = jnp.asarray(inputs.radar_covariance)
     runs["cvrdcnet_ekf_vm_sigma"] = inputs._replace(
         radar_covariance=net_cov_in * jnp.asarray(inflation, net_cov_in.dtype)
@@ -475,7 +480,10 @@ def run_methods(
     start_source = "groundtruth" if cfg.init == "groundtruth" else "cvrdcnet"
     if classical is not None:
         classical = (classical[0], noise.calibrate_lsq(classical[1]))
-        lsq_problem = filter_problem(seq, *classical, cfg, noise)
+        # the filter gets the white-noise equivalent of its correlated errors; the start's
+        # choice of source (_start_sigma) compares the per-frame claims
+        lsq_cov = classical[1] * source_inflation(seq, noise, "lsq")[None]
+        lsq_problem = filter_problem(seq, classical[0], lsq_cov, cfg, noise)
         params["doppler_lsq_ekf"] = base._replace(
             network_cov_scale=base.network_cov_scale * 0.0 + 1.0
         )
@@ -672,7 +680,8 @@ def fuse_sequence(
             "origin": noise.origin,
             **dataclasses.asdict(noise),
             # per-axis factor on the network's R and Sigma for its correlated errors
-            "network_inflation": [float(x) for x in np.diag(network_inflation(seq, noise))],
+            "network_inflation": [float(x) for x in np.diag(source_inflation(seq, noise))],
+            "lsq_inflation": [float(x) for x in np.diag(source_inflation(seq, noise, "lsq"))],
         },
         "methods": summarise(estimates, truth, poses),
         # How far the pose-derived target itself is from the scoring target (zero on real

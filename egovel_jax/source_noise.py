@@ -24,7 +24,9 @@ is right as it comes:
   tau sigma^2 is the white-noise variance with the same information. `network_correlation_time`
   (s, per axis) is tau measured on runs of consecutive validation frames (`correlation_time`);
   fusion multiplies the network's R and Sigma by max(1, tau / frame interval) per axis
-  (`SourceNoise.network_inflation`).
+  (`SourceNoise.network_inflation`). Doppler LSQ's errors persist too (the same static scene
+  seen for seconds): `lsq_correlation_time`, on its good frames, inflates its calibrated
+  covariance in `doppler_lsq_ekf` the same way (`SourceNoise.lsq_inflation`).
 
 These are fitted on our validation data and so are only right on data like it; the filter's
 online noise scale and source-health rules (`egovel_jax.ekf.ROBUST_DEFAULTS`) handle the rest.
@@ -67,6 +69,7 @@ class SourceNoise:
         lsq_floor: m/s, f, added in quadrature to Doppler LSQ's standard deviations.
         network_correlation_time: (3,) s, the integrated correlation time of the network's
             errors per axis (0: white, no inflation).
+        lsq_correlation_time: (3,) s, the same for Doppler LSQ's errors on its good frames.
         origin: where the numbers come from ("default" when not fitted).
         report: coverage and frame counts of the fit.
     """
@@ -76,18 +79,18 @@ class SourceNoise:
     lsq_sigma_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     lsq_floor: float = LSQ_FLOOR
     network_correlation_time: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lsq_correlation_time: tuple[float, float, float] = (0.0, 0.0, 0.0)
     origin: str = "default"
     report: dict = dataclasses.field(default_factory=dict)
 
     def network_inflation(self, frame_interval: float) -> np.ndarray:
         """(3,) per-axis factor max(1, tau / frame_interval) on the network's variances at a
         radar frame interval (s): the white-noise equivalent of its correlated errors."""
-        if not (np.isfinite(frame_interval) and frame_interval > 0):
-            raise ValueError(
-                f"frame_interval: expected a positive number of s, found {frame_interval}"
-            )
-        tau = np.asarray(self.network_correlation_time, np.float64)
-        return np.maximum(1.0, tau / frame_interval)
+        return _inflation(self.network_correlation_time, frame_interval)
+
+    def lsq_inflation(self, frame_interval: float) -> np.ndarray:
+        """(3,) the same factor for Doppler LSQ's (calibrated) covariance."""
+        return _inflation(self.lsq_correlation_time, frame_interval)
 
     def calibrate_lsq(self, cov: np.ndarray) -> np.ndarray:
         """(N, 3, 3) Doppler-LSQ covariances -> K Sigma K + f^2 I (NaN rows stay NaN)."""
@@ -124,11 +127,20 @@ class SourceNoise:
                 network_correlation_time=tuple(
                     float(x) for x in d.get("network_correlation_time", (0.0, 0.0, 0.0))
                 ),
+                lsq_correlation_time=tuple(
+                    float(x) for x in d.get("lsq_correlation_time", (0.0, 0.0, 0.0))
+                ),
                 origin=str(d["origin"]),
                 report=dict(d.get("report", {})),
             )
         except (ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{path}: not a source-noise file ({type(e).__name__}: {e})") from e
+
+
+def _inflation(tau, frame_interval: float) -> np.ndarray:
+    if not (np.isfinite(frame_interval) and frame_interval > 0):
+        raise ValueError(f"frame_interval: expected a positive number of s, found {frame_interval}")
+    return np.maximum(1.0, np.asarray(tau, np.float64) / frame_interval)
 
 
 def _finite_rows(*arrays) -> np.ndarray:
@@ -254,7 +266,8 @@ def fit_source_noise(
         lsq: the same for Doppler LSQ (NaN rows: failed frames), or None to keep its defaults.
         origin: recorded in the result (e.g. the dataset file and split).
         runs, frame_interval: (N,) run labels of consecutive frames and the s between them,
-            to fit `network_correlation_time`; None: errors taken as white.
+            to fit the correlation times (both sources' frames in the same order); None:
+            errors taken as white.
     """
     variance, scale = fit_network(*network)
     tau = np.zeros(3)
@@ -266,7 +279,7 @@ def fit_source_noise(
         "network_coverage_1sigma_before": _coverage(*network),
         "network_coverage_1sigma_after": _coverage(network[0], network[1] * scale, network[2]),
     }
-    k = np.ones(3)
+    k, lsq_tau = np.ones(3), np.zeros(3)
     if lsq is not None:
         try:
             k = fit_lsq(*lsq, floor=floor)
@@ -278,6 +291,10 @@ def fit_source_noise(
         finite = _finite_rows(*lsq)
         good = finite & np.all(np.abs(lsq[0] - lsq[2]) < LSQ_GROSS, axis=1)
         fitted = tuple(a[good] for a in lsq)
+        if runs is not None and good.sum() >= 10:  # failed, gross frames break their pairs
+            err = np.where(good[:, None], lsq[0] - lsq[2], np.nan)
+            lsq_tau = correlation_time(err, runs, frame_interval)
+            report["lsq_correlation_frames"] = [float(x) for x in lsq_tau / frame_interval]
         report |= {
             "lsq_frames": int(finite.sum()),
             "lsq_frames_failed": int((~finite).sum()),
@@ -294,6 +311,7 @@ def fit_source_noise(
         lsq_sigma_scale=tuple(float(x) for x in k),
         lsq_floor=floor,
         network_correlation_time=tuple(float(x) for x in tau),
+        lsq_correlation_time=tuple(float(x) for x in lsq_tau),
         origin=origin,
         report=report,
     )

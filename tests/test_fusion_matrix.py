@@ -130,6 +130,15 @@ def test_every_update_fuses_an_honest_source(update, monkeypatch):
     assert np.all(mae <= 1.1 * np.asarray(summary["cvrdcnet"]["mae"])), mae
 
 
+def _ar1(rng, n, rho):
+    """(n,) stationary AR(1) series of unit variance."""
+    x = np.zeros(n)
+    x[0] = rng.normal()
+    for t in range(1, n):
+        x[t] = rho * x[t - 1] + rng.normal() * np.sqrt(1 - rho**2)
+    return x
+
+
 def test_a_source_with_correlated_errors_counts_once_per_correlation_time():
     """A network whose forward-speed error persists (AR(1), rho 0.97 per 0.2 s frame, sigma
     1 m/s: what ours does on the longboard): with the correlation time fitted on a validation
@@ -141,10 +150,7 @@ def test_a_source_with_correlated_errors_counts_once_per_correlation_time():
     rng = np.random.default_rng(1)
 
     def source():
-        x = np.zeros(n)
-        x[0] = rng.normal()
-        for t in range(1, n):
-            x[t] = 0.97 * x[t - 1] + rng.normal() * np.sqrt(1 - 0.97**2)
+        x = _ar1(rng, n, 0.97)
         err = np.stack([x, rng.normal(0, 0.1, n), rng.normal(0, 0.1, n)], axis=1)
         return truth + err, np.broadcast_to(np.diag([1.0, 0.01, 0.01]), (n, 3, 3)).copy()
 
@@ -163,3 +169,33 @@ def test_a_source_with_correlated_errors_counts_once_per_correlation_time():
     for fused, _ in pairs:
         fitted_x, white_x = maes["fitted"][fused]["mae"][0], maes["white"][fused]["mae"][0]
         assert fitted_x < 0.5 * white_x, (fused, fitted_x, white_x)
+
+
+def test_doppler_lsq_with_correlated_errors_fuses_to_a_consistent_covariance():
+    """Doppler LSQ errors that persist (AR(1), rho 0.95, honest marginal sigma 5 cm/s): fed
+    as white, the fused covariance is overconfident (NEES 61 for 3 degrees of freedom); with
+    the correlation time fitted on a validation draw it is 4.8, and the fused MAE still meets
+    the bound."""
+    seq, truth = _imu_case(IMU_CASES["tactical"])
+    n = truth.shape[0]
+    dt = float(np.median(np.diff(seq.radar_timestamps)))
+    rng = np.random.default_rng(2)
+
+    def source():
+        err = 0.05 * np.stack([_ar1(rng, n, 0.95) for _ in range(3)], axis=1)
+        return truth + err, np.broadcast_to(0.05**2 * np.eye(3), (n, 3, 3)).copy()
+
+    val_mean, _ = source()
+    tau = correlation_time(val_mean - truth, np.zeros(n), dt)
+    net = (truth + rng.normal(0, 0.3, truth.shape), np.broadcast_to(0.09 * np.eye(3), (n, 3, 3)))
+    lsq = source()
+    nees = {}
+    for name, tau_used in (("white", (0.0, 0.0, 0.0)), ("fitted", tuple(tau))):
+        noise = SourceNoise(lsq_sigma_scale=(1.0, 1.0, 1.0), lsq_floor=0.0,
+                            lsq_correlation_time=tau_used)  # fmt: skip
+        est = run_methods(seq, *net, truth, FuseConfig(), classical=lsq, noise=noise)
+        summary = summarise(est, truth)
+        nees[name] = summary["doppler_lsq_ekf"]["nees"]
+        if name == "fitted":
+            _assert_never_hurts(summary, (("doppler_lsq_ekf", "doppler_lsq"),), "correlated lsq")
+    assert nees["white"] > 20 and nees["fitted"] < 8, nees

@@ -135,11 +135,20 @@ def test_inflation_is_tau_over_the_frame_interval_and_old_files_read_as_white(tm
     e, runs = _ar1(rng, 4, 60, [0.9, 0.0, 0.0], [0.5, 0.1, 0.1])
     truth = rng.normal(0, 1, e.shape)
     net = (truth + e, np.broadcast_to(np.eye(3) * 0.04, (e.shape[0], 3, 3)).copy(), truth)
-    fitted = fit_source_noise(net, origin="test", runs=runs, frame_interval=0.2)
+    lsq_e, _ = _ar1(rng, 4, 60, [0.0, 0.9, 0.0], [0.02, 0.05, 0.02])
+    lsq_mean = truth + lsq_e
+    lsq_mean[[7, 100]] = np.nan  # failed frames
+    lsq_mean[50] += 4.0  # a fold: gross, left out of both fits
+    lsq = (lsq_mean, np.broadcast_to(np.eye(3) * 0.02**2, (240, 3, 3)).copy(), truth)
+    fitted = fit_source_noise(net, lsq, origin="test", runs=runs, frame_interval=0.2)
     assert fitted.network_correlation_time[0] > 5 * 0.2 and fitted.report["network_frames"] == 240
+    tau_lsq = np.asarray(fitted.lsq_correlation_time) / 0.2  # frames
+    assert tau_lsq[1] > 5 and tau_lsq[0] < 2 and tau_lsq[2] < 2, tau_lsq
+    np.testing.assert_allclose(fitted.lsq_inflation(0.2), np.maximum(1.0, tau_lsq))
     fitted.save(tmp_path)
     assert SourceNoise.load(tmp_path) == fitted
     old = json.loads((tmp_path / "source_noise.json").read_text())
-    del old["network_correlation_time"]  # written before the correlation fit
+    del old["network_correlation_time"], old["lsq_correlation_time"]  # before the fit existed
     (tmp_path / "source_noise.json").write_text(json.dumps(old))
     np.testing.assert_allclose(SourceNoise.load(tmp_path).network_inflation(0.2), 1.0)
+    np.testing.assert_allclose(SourceNoise.load(tmp_path).lsq_inflation(0.2), 1.0)
