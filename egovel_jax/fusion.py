@@ -59,6 +59,8 @@ DATA_INIT_TILT_STD = 0.03
 FILTER_METHODS = ("imu_only", "cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma")
 METHODS = ("cvrdcnet", *FILTER_METHODS)
 CLASSICAL_METHODS = ("doppler_lsq", "doppler_lsq_ekf")
+#: `FuseConfig.correlated_noise`: which sources get their correlation-time inflation.
+CORRELATED_NOISE_MODES = ("network", "both", "off")
 #: `FuseConfig.imu_noise`: the white densities from the preset raised to the stream's floor, or
 #: the preset alone.
 IMU_NOISE_MODES = ("data", "preset")
@@ -89,6 +91,10 @@ class FuseConfig:
         batch_size: frames per network call.
         update: the radar update of every filter method (`ekf.run_filter`'s `update`: "ekf",
             "iekf" or "ukf"; docs/filter_updates.md).
+        correlated_noise: whose covariances are inflated by their errors' correlation time
+            (`source_noise.json`, docs/fusion.md): "network" (default), "both" (Doppler LSQ
+            too) or "off". Doppler LSQ's correlation comes from the scene, so our validation
+            scenes' figure need not hold on other data: opt-in.
     """
 
     init: str = "data"
@@ -99,6 +105,7 @@ class FuseConfig:
     network_cov_scale: float | None = None
     batch_size: int = 8
     update: str = "ekf"
+    correlated_noise: str = "network"
 
     def __post_init__(self):
         if self.update not in ekf.UPDATES:
@@ -110,6 +117,11 @@ class FuseConfig:
                 f"FuseConfig.init: expected 'groundtruth' or 'data', found {self.init!r}"
             )
         imu_preset(self.imu)  # raises on an unknown name, listing the known ones
+        if self.correlated_noise not in CORRELATED_NOISE_MODES:
+            raise ValueError(
+                f"FuseConfig.correlated_noise: expected one of {CORRELATED_NOISE_MODES}, "
+                f"found {self.correlated_noise!r}"
+            )
         if self.imu_noise not in IMU_NOISE_MODES:
             raise ValueError(
                 f"FuseConfig.imu_noise: expected one of {IMU_NOISE_MODES}, found {self.imu_noise!r}"
@@ -283,14 +295,16 @@ def _imu_noise_report(seq: coloradar.Sequence, cfg: FuseConfig) -> dict:
 
 
 def source_inflation(
-    seq: coloradar.Sequence, noise: SourceNoise, source: str = "network"
+    seq: coloradar.Sequence, noise: SourceNoise, cfg: FuseConfig, source: str = "network"
 ) -> np.ndarray:
     """(3, 3) factors sqrt(f_i f_j) on a source's covariance, f = max(1, tau_i / dt): its
     errors' correlation time over the sequence's median radar frame interval
     (`SourceNoise.network_inflation`, or `lsq_inflation` for source="lsq"; 1 where the noise
-    file has no correlation fit)."""
+    file has no correlation fit or `cfg.correlated_noise` leaves the source out)."""
     if source not in ("network", "lsq"):
         raise ValueError(f"source: expected 'network' or 'lsq', found {source!r}")
+    if cfg.correlated_noise == "off" or (source == "lsq" and cfg.correlated_noise != "both"):
+        return np.ones((3, 3))
     t = np.asarray(seq.radar_timestamps, np.float64)
     dt = float(np.median(np.diff(t))) if t.size > 1 else np.nan
     if not (np.isfinite(dt) and dt > 0):
@@ -307,7 +321,7 @@ def filter_params(
     the fixed-R mode)."""
     R_IR, p_IR = imu_radar_extrinsics(seq.calib)
     fixed = (
-        np.diag(noise.network_variance) * source_inflation(seq, noise)
+        np.diag(noise.network_variance) * source_inflation(seq, noise, cfg)
         if cfg.fixed_sigma is None
         else cfg.fixed_sigma**2 * np.eye(3)
     )
@@ -462,7 +476,7 @@ def run_methods(
     runs = {name: inputs for name in params}
     runs["imu_only"] = inputs._replace(radar_valid=np.zeros_like(np.asarray(inputs.radar_valid)))
     # The network's correlated errors (fixed R: in filter_params); the map's output likewise.
-    inflation = source_inflation(seq, noise)[None]  # (1, 3, 3) over the frames
+    inflation = source_inflation(seq, noise, cfg)[None]  # (1, 3, 3) over the frames
     net_cov_in = jnp.asarray(inputs.radar_covariance)
     runs["cvrdcnet_ekf_vm_sigma"] = inputs._replace(
         radar_covariance=net_cov_in * jnp.asarray(inflation, net_cov_in.dtype)
@@ -482,7 +496,7 @@ def run_methods(
         classical = (classical[0], noise.calibrate_lsq(classical[1]))
         # the filter gets the white-noise equivalent of its correlated errors; the start's
         # choice of source (_start_sigma) compares the per-frame claims
-        lsq_cov = classical[1] * source_inflation(seq, noise, "lsq")[None]
+        lsq_cov = classical[1] * source_inflation(seq, noise, cfg, "lsq")[None]
         lsq_problem = filter_problem(seq, classical[0], lsq_cov, cfg, noise)
         params["doppler_lsq_ekf"] = base._replace(
             network_cov_scale=base.network_cov_scale * 0.0 + 1.0
@@ -680,8 +694,8 @@ def fuse_sequence(
             "origin": noise.origin,
             **dataclasses.asdict(noise),
             # per-axis factor on the network's R and Sigma for its correlated errors
-            "network_inflation": [float(x) for x in np.diag(source_inflation(seq, noise))],
-            "lsq_inflation": [float(x) for x in np.diag(source_inflation(seq, noise, "lsq"))],
+            "network_inflation": [float(x) for x in np.diag(source_inflation(seq, noise, cfg))],
+            "lsq_inflation": [float(x) for x in np.diag(source_inflation(seq, noise, cfg, "lsq"))],
         },
         "methods": summarise(estimates, truth, poses),
         # How far the pose-derived target itself is from the scoring target (zero on real

@@ -72,11 +72,11 @@ def run_reporting_errors(fn: Callable[[], object]) -> int:
 
 
 def add_filter_arguments(p) -> None:
-    """--init, --imu, --imu-noise, --update and --no-robust: the filter settings of fuse and
-    evaluate (`filter_config` reads them back)."""
+    """--init, --imu, --imu-noise, --update, --correlated-noise and --no-robust: the filter
+    settings of fuse and evaluate (`filter_config` reads them back)."""
     from egovel_jax.ekf import UPDATES
     from egovel_jax.ekf.imu_presets import IMU_PRESETS
-    from egovel_jax.fusion import IMU_NOISE_MODES, FuseConfig
+    from egovel_jax.fusion import CORRELATED_NOISE_MODES, IMU_NOISE_MODES, FuseConfig
 
     p.add_argument(
         "--init",
@@ -106,6 +106,14 @@ def add_filter_arguments(p) -> None:
         "docs/filter_updates.md (default %(default)s)",
     )
     p.add_argument(
+        "--correlated-noise",
+        choices=list(CORRELATED_NOISE_MODES),
+        default=FuseConfig.correlated_noise,
+        help="inflate a source's covariance by its errors' correlation time over the frame "
+        "interval (source_noise.json; docs/fusion.md): the network's (default), both sources' "
+        "('both': Doppler LSQ's too, whose correlation comes from the scene) or none ('off')",
+    )
+    p.add_argument(
         "--no-robust",
         dest="robust",
         action="store_false",
@@ -118,5 +126,11 @@ def filter_config(a, **fields):
     from egovel_jax.fusion import FuseConfig
 
     return FuseConfig(
-        init=a.init, imu=a.imu, imu_noise=a.imu_noise, robust=a.robust, update=a.update, **fields
+        init=a.init,
+        imu=a.imu,
+        imu_noise=a.imu_noise,
+        robust=a.robust,
+        update=a.update,
+        correlated_noise=a.correlated_noise,
+        **fields,
     )

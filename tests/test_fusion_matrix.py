@@ -193,9 +193,12 @@ def test_doppler_lsq_with_correlated_errors_fuses_to_a_consistent_covariance():
     for name, tau_used in (("white", (0.0, 0.0, 0.0)), ("fitted", tuple(tau))):
         noise = SourceNoise(lsq_sigma_scale=(1.0, 1.0, 1.0), lsq_floor=0.0,
                             lsq_correlation_time=tau_used)  # fmt: skip
-        est = run_methods(seq, *net, truth, FuseConfig(), classical=lsq, noise=noise)
+        cfg = FuseConfig(correlated_noise="both")
+        est = run_methods(seq, *net, truth, cfg, classical=lsq, noise=noise)
         summary = summarise(est, truth)
         nees[name] = summary["doppler_lsq_ekf"]["nees"]
         if name == "fitted":
             _assert_never_hurts(summary, (("doppler_lsq_ekf", "doppler_lsq"),), "correlated lsq")
     assert nees["white"] > 20 and nees["fitted"] < 8, nees
+    with pytest.raises(ValueError, match="FuseConfig.correlated_noise: expected one of"):
+        FuseConfig(correlated_noise="lsq")

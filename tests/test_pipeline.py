@@ -249,7 +249,7 @@ def test_source_noise_is_fitted_and_reported(pipeline):
     np.testing.assert_allclose(
         fuse["source_noise"]["network_inflation"], np.maximum(1.0, tau / dt), rtol=1e-3
     )
-    lsq_tau = np.asarray(noise.lsq_correlation_time)
-    np.testing.assert_allclose(
-        fuse["source_noise"]["lsq_inflation"], np.maximum(1.0, lsq_tau / dt), rtol=1e-3
-    )
+    # fitted and stored, applied only with --correlated-noise both (not the default)
+    assert np.all(np.asarray(noise.lsq_correlation_time) >= 0)
+    assert fuse["config"]["correlated_noise"] == "network"
+    np.testing.assert_allclose(fuse["source_noise"]["lsq_inflation"], 1.0)
