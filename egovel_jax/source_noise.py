@@ -83,6 +83,15 @@ class SourceNoise:
     origin: str = "default"
     report: dict = dataclasses.field(default_factory=dict)
 
+    def __post_init__(self):
+        for name in ("network_correlation_time", "lsq_correlation_time"):
+            tau = np.asarray(getattr(self, name), np.float64)
+            if tau.shape != (3,) or not np.all(np.isfinite(tau) & (tau >= 0)):
+                raise ValueError(
+                    f"SourceNoise.{name}: expected 3 finite values >= 0 (s), found "
+                    f"{getattr(self, name)!r}"
+                )
+
     def network_inflation(self, frame_interval: float) -> np.ndarray:
         """(3,) per-axis factor max(1, tau / frame_interval) on the network's variances at a
         radar frame interval (s): the white-noise equivalent of its correlated errors."""

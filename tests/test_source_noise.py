@@ -152,3 +152,7 @@ def test_inflation_is_tau_over_the_frame_interval_and_old_files_read_as_white(tm
     (tmp_path / "source_noise.json").write_text(json.dumps(old))
     np.testing.assert_allclose(SourceNoise.load(tmp_path).network_inflation(0.2), 1.0)
     np.testing.assert_allclose(SourceNoise.load(tmp_path).lsq_inflation(0.2), 1.0)
+    old["lsq_correlation_time"] = [0.1, -1.0, 0.0]  # a hand-edited file
+    (tmp_path / "source_noise.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="source_noise.json: not a source-noise file.*lsq_corr"):
+        SourceNoise.load(tmp_path)
