@@ -15,7 +15,14 @@ def setup_logging(
     level: int = logging.INFO, fmt: str = "%(levelname)s %(name)s: %(message)s"
 ) -> None:
     """The project's messages at `level`; libraries' (jax's backend probing, orbax's per-file
-    log) only from WARNING, so a user sees results and progress, not developer diagnostics."""
+    log) only from WARNING, so a user sees results and progress, not developer diagnostics.
+
+    Importing orbax logs through absl, and that first module-level `logging.log` call installs
+    Python's default root handler (format "INFO:name:message"): it gets our format. Other
+    handlers (a test runner's capture) are left alone."""
+    for handler in logging.getLogger().handlers:
+        if handler.formatter is not None and handler.formatter._fmt == logging.BASIC_FORMAT:
+            handler.setFormatter(logging.Formatter(fmt))
     logging.basicConfig(format=fmt)
     logging.getLogger().setLevel(logging.WARNING)
     for name in ("egovel_jax", "experiments", "bench"):

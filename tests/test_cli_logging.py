@@ -28,3 +28,13 @@ def test_setup_logging_keeps_library_info_quiet(clean_logging):
     for name in ("egovel_jax.fusion", "experiments.check_conventions"):
         assert logging.getLogger(name).isEnabledFor(logging.INFO)
         assert not logging.getLogger(name).isEnabledFor(logging.DEBUG)
+
+
+def test_setup_logging_replaces_a_root_handler_a_library_installed(clean_logging):
+    """orbax's import logs through absl, which installs Python's default root handler first."""
+    logging.getLogger().handlers[:] = []
+    logging.basicConfig()  # what the first module-level logging.log call does
+    setup_logging()
+    (handler,) = logging.getLogger().handlers
+    record = logging.LogRecord("egovel_jax.fusion", logging.INFO, __file__, 1, "hello", (), None)
+    assert handler.format(record) == "INFO egovel_jax.fusion: hello"
