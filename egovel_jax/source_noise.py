@@ -54,7 +54,7 @@ ONE_SIGMA = 0.6826894921370859
 LSQ_FLOOR = 0.02
 #: m/s: Doppler-LSQ residuals beyond it are failures, left out of the covariance fit.
 LSQ_GROSS = 1.0
-#: Frames: the longest lag summed into a correlation time (also at most half the shortest run).
+#: Frames: the longest lag summed into a correlation time (also at most half the longest run).
 MAX_CORRELATION_LAG = 25
 
 
@@ -184,7 +184,8 @@ def correlation_time(
     rho_k = <e_t e_t+k> / <e_t^2>, pooled over the runs (pairs within one run only; errors
     not de-meaned: a bias that persists through a run is exactly the correlation that
     matters), tau = 1 + 2 sum_k rho_k over k = 1.. up to the first rho_k <= 0 (Geyer's initial
-    positive sequence) and at most `max_lag` and half the shortest run; times frame_interval.
+    positive sequence) and at most `max_lag` and half the longest run (a shorter run gives the
+    pairs it has); times frame_interval.
 
     Args:
         residuals: (N, 3) estimate minus truth, frames of one run consecutive and in order;
@@ -199,15 +200,15 @@ def correlation_time(
     if not (np.isfinite(frame_interval) and frame_interval > 0):
         raise ValueError(f"frame_interval: expected a positive number of s, found {frame_interval}")
     groups = [e[runs == r] for r in np.unique(runs)]
-    shortest = min(len(g) for g in groups)
-    lags = min(int(max_lag), shortest // 2)
+    longest = max((len(g) for g in groups), default=0)
+    lags = min(int(max_lag), longest // 2)
     if lags < 1:
-        raise ValueError(f"runs: expected runs of at least 2 frames, the shortest has {shortest}")
+        raise ValueError(f"runs: expected a run of at least 2 frames, the longest has {longest}")
 
     def mean_product(k):
-        prods = [g[: len(g) - k] * g[k:] for g in groups]
+        prods = [g[: len(g) - k] * g[k:] for g in groups if len(g) > k]
         prods = np.concatenate([p[np.all(np.isfinite(p), axis=1)] for p in prods])
-        return prods.mean(axis=0)
+        return prods.mean(axis=0) if len(prods) else np.zeros(3)  # no pair: no correlation
 
     var = mean_product(0)
     tau = np.ones(3)

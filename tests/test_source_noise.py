@@ -126,6 +126,15 @@ def test_correlation_time_rejects_bad_input():
         correlation_time(np.zeros((3, 3)), np.arange(3), 0.2)
 
 
+def test_a_dropped_frame_splits_a_run_without_breaking_the_fit(rng):
+    """A gap leaves a 1-frame run beside long ones: it gives no pairs, the rest still count."""
+    e, runs = _ar1(rng, 10, 200, [0.8, 0.0, 0.0], [1.0, 1.0, 1.0])
+    runs = runs.copy()
+    runs[0] = -1  # its own run of one frame
+    tau = correlation_time(e, runs, frame_interval=1.0)
+    assert 7.0 < tau[0] < 11.0 and tau[1] < 1.3, tau
+
+
 def test_inflation_is_tau_over_the_frame_interval_and_old_files_read_as_white(tmp_path, rng):
     noise = SourceNoise(network_correlation_time=(2.0, 0.5, 0.0))
     np.testing.assert_allclose(noise.network_inflation(0.2), [10.0, 2.5, 1.0])
