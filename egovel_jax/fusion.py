@@ -23,9 +23,7 @@ that is off, overconfident or failing from pulling the state away.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import logging
 from pathlib import Path
 from typing import NamedTuple
@@ -34,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
-from tqdm.auto import tqdm
 
 from . import coloradar, ekf, groundtruth, metrics, sigma_calibration
 from .coloradar import layout
@@ -46,10 +43,10 @@ from .ekf.imu_presets import (
     imu_preset,
     white_noise_from_data,
 )
-from .inference import TrainedModel, load_trained_model, predict
-from .parallel import row_batches
-from .radar import make_cube_fn
+from .fusion_outputs import write_outputs, write_tum
+from .inference import load_trained_model
 from .source_noise import SourceNoise
+from .source_predictions import doppler_lsq_predictions, network_predictions
 
 log = logging.getLogger("egovel_jax.fusion")
 DEFAULT_NOISE = SourceNoise()
@@ -155,62 +152,6 @@ def imu_radar_extrinsics(calib: coloradar.Calib) -> tuple[np.ndarray, np.ndarray
     R_bi, p_bi = calib.T_base_imu.rotation, np.asarray(calib.T_base_imu.translation)
     R_bc, p_bc = calib.T_base_cascade.rotation, np.asarray(calib.T_base_cascade.translation)
     return R_bi.T @ R_bc, R_bi.T @ (p_bc - p_bi)
-
-
-def network_predictions(
-    seq: coloradar.Sequence, model: TrainedModel, *, batch_size: int = 8, progress: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
-    """The network's mean (N, 3) and covariance (N, 3, 3) in m/s for every frame of `seq`.
-
-    Cubes are formed with the run's own cube config and normalisation, exactly as in training.
-    """
-    cube_fn = make_cube_fn(seq.calib, model.cube)
-    inv_scale = (1.0 / model.norm.cube_scale).astype(np.float32)[:, None, None]
-    means, covs = [], []
-    bar = tqdm(
-        total=seq.num_frames, desc=f"CV-RDCNet {seq.name}", unit="frame", disable=not progress
-    )
-    for idx in row_batches(np.arange(seq.num_frames), batch_size):
-        # The short last batch repeats its last frame up to the full size, so the cube and the
-        # network compile once per sequence instead of again for the tail.
-        adc = np.stack([seq.adc_frame_raw(i) for i in idx])
-        adc = np.concatenate([adc, np.repeat(adc[-1:], batch_size - len(idx), axis=0)])
-        cubes = np.asarray(cube_fn(adc)) * inv_scale
-        m, c = predict(model, cubes, batch_size=batch_size)
-        means.append(m[: len(idx)])
-        covs.append(c[: len(idx)])
-        bar.update(len(idx))
-    bar.close()
-    return np.concatenate(means), np.concatenate(covs)
-
-
-def doppler_lsq_predictions(
-    seq: coloradar.Sequence, *, batch_size: int = 8, seed: int = 0, progress: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
-    """The classical estimate per frame: CFAR/DoA point cloud -> REVE RANSAC-LSQ.
-
-    Returns:
-        mean (N, 3) and covariance (N, 3, 3), NaN where the estimator reports failure.
-    """
-    from .baselines import detector_config, doppler_lsq
-    from .radar import make_detector
-
-    detector = make_detector(seq.calib)
-    config = detector_config(2.0 * seq.calib.waveform.max_unambiguous_velocity)
-    key = jax.random.key(seed)
-    means, covs = [], []
-    bar = tqdm(
-        total=seq.num_frames, desc=f"doppler_lsq {seq.name}", unit="frame", disable=not progress
-    )
-    for idx in row_batches(np.arange(seq.num_frames), batch_size):
-        adc = np.stack([seq.adc_frame_raw(i) for i in idx])
-        key, sub = jax.random.split(key)
-        est = doppler_lsq(detector(adc), sub, config)
-        means.append(np.asarray(est.velocity, np.float64))
-        covs.append(np.asarray(est.covariance, np.float64))
-        bar.update(len(idx))
-    bar.close()
-    return np.concatenate(means), np.concatenate(covs)
 
 
 def _imu_truth_at(seq: coloradar.Sequence, t: float):
@@ -604,51 +545,6 @@ def summarise(
     return out
 
 
-def write_outputs(res: FuseResult, out_dir: Path, plots: bool = True) -> Path:
-    """fuse.json, estimates.csv, TUM trajectories and plots under out_dir/<sequence>/."""
-    from . import plots as plotting
-
-    d = Path(out_dir) / res.sequence
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "fuse.json").write_text(json.dumps(res.summary, indent=1) + "\n")
-    with open(d / "estimates.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["t", "method", "vx", "vy", "vz", "sx", "sy", "sz", "gt_vx", "gt_vy", "gt_vz"])
-        for name, e in res.estimates.items():
-            sig = (
-                np.sqrt(np.diagonal(e.covariance, axis1=1, axis2=2))
-                if e.covariance is not None
-                else np.full_like(e.velocity, np.nan)
-            )
-            for k in range(res.timestamps.size):
-                w.writerow(
-                    [
-                        f"{res.timestamps[k]:.6f}",
-                        name,
-                        *(f"{x:.6f}" for x in e.velocity[k]),
-                        *(f"{x:.6f}" for x in sig[k]),
-                        *(f"{x:.6f}" for x in res.truth[k]),
-                    ]
-                )
-    traj = d / "trajectories"
-    traj.mkdir(exist_ok=True)
-    for name, e in res.estimates.items():
-        _write_tum(traj / f"{name}.tum", res.timestamps, e.radar_position, e.radar_quaternion_xyzw)
-    if plots:
-        plotting.plot_velocities(res, d / "velocity.png")
-        plotting.plot_network_sigma(res, d / "network_sigma.png")
-        plotting.plot_nees(res, d / "nees.png")
-    return d
-
-
-def _write_tum(path: Path, t, p, q):
-    ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
-    if not ok.any():
-        return  # a method without a trajectory (doppler_lsq alone) gets no file
-    rows = np.column_stack([t[ok], p[ok], q[ok]])
-    np.savetxt(path, rows, fmt="%.6f", header="timestamp tx ty tz qx qy qz qw", comments="# ")
-
-
 def fuse_sequence(
     sequence: str | Path,
     run_dir: str | Path,
@@ -711,28 +607,5 @@ def fuse_sequence(
     )
     if out_dir is not None:
         d = write_outputs(res, Path(out_dir))
-        _write_tum(d / "trajectories" / "groundtruth.tum", seq.radar_timestamps, gt_p, gt_q)
+        write_tum(d / "trajectories" / "groundtruth.tum", seq.radar_timestamps, gt_p, gt_q)
     return res
-
-
-def format_table(summary: dict) -> str:
-    """The per-method MSE/MAE table printed by `experiments.fuse`."""
-    poses = all("mae_poses" in m for m in summary["methods"].values())
-    lines = [
-        f"{summary['sequence']} ({summary['source']}, target from {summary['target_source']},"
-        f" {summary['frames_scored']} frames)",
-        f"{'method':24s} {'MSE x':>8s} {'MSE y':>8s} {'MSE z':>8s} "
-        f"{'MAE x':>8s} {'MAE y':>8s} {'MAE z':>8s}"
-        + (f" {'MAEp x':>8s} {'MAEp y':>8s} {'MAEp z':>8s}" if poses else ""),
-    ]
-    for name, m in summary["methods"].items():
-        lines.append(
-            f"{name:24s} "
-            + " ".join(f"{v:8.4f}" for v in m["mse"])
-            + " "
-            + " ".join(f"{v:8.4f}" for v in m["mae"])
-            + ("".join(f" {v:8.4f}" for v in m["mae_poses"]) if poses else "")
-        )
-    if poses:
-        lines.append("MAEp: against the pose-derived target (10 Hz poses through the spline)")
-    return "\n".join(lines)

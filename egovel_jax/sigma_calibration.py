@@ -213,9 +213,10 @@ def calibrate_run(
     """
     from . import coloradar
     from .dataset import target_velocity
-    from .fusion import FuseConfig, filter_problem, network_predictions
+    from .fusion import FuseConfig, filter_problem
     from .inference import load_trained_model
     from .source_noise import SourceNoise
+    from .source_predictions import network_predictions
 
     model = load_trained_model(run_dir)
     noise = SourceNoise.load(run_dir)

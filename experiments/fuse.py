@@ -14,7 +14,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from egovel_jax.fusion import FuseConfig, format_table, fuse_sequence
+from egovel_jax.fusion import FuseConfig, fuse_sequence
+from egovel_jax.fusion_outputs import format_table
 
 from .common import (
     add_filter_arguments,

@@ -36,8 +36,9 @@ import numpy as np
 from egovel_jax import coloradar, ekf, metrics
 from egovel_jax.dataset import target_velocity
 from egovel_jax.ekf.tuning import fit
-from egovel_jax.fusion import FuseConfig, filter_problem, network_predictions
+from egovel_jax.fusion import FuseConfig, filter_problem
 from egovel_jax.inference import load_trained_model
+from egovel_jax.source_predictions import network_predictions
 
 from .common import ensure_sequence, require_checkpoint, run_reporting_errors, setup_logging
 

@@ -19,7 +19,8 @@ from scipy.interpolate import make_smoothing_spline
 from scipy.spatial.transform import Rotation
 
 from egovel_jax.coloradar import open_sequence
-from egovel_jax.fusion import MethodEstimate, format_table, pose_target, summarise
+from egovel_jax.fusion import MethodEstimate, pose_target, summarise
+from egovel_jax.fusion_outputs import format_table
 from egovel_jax.sim import SequenceSimulator, SimConfig, read_truth, simulate_sequence
 
 CUTOFF_HZ = 1.0  # the ground-truth spline's cutoff (docs/design.md §5)

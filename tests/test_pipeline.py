@@ -20,8 +20,8 @@ from egovel_jax.fusion import (
     CLASSICAL_METHODS,
     FILTER_METHODS,
     METHODS,
-    format_table,
 )
+from egovel_jax.fusion_outputs import format_table
 from egovel_jax.nn.config import ModelConfig
 from egovel_jax.radar import CubeConfig
 from egovel_jax.sim import SimConfig, simulate_sequence
@@ -135,7 +135,7 @@ def test_metrics_equal_a_recomputation_from_estimates_csv(pipeline):
 def test_network_in_fusion_sees_the_training_input(pipeline):
     """fusion's cube path equals the dataset's (a scaled or differently formed cube fails)."""
     from egovel_jax import coloradar
-    from egovel_jax.fusion import network_predictions
+    from egovel_jax.source_predictions import network_predictions
 
     _, _, root = pipeline
     model = I.load_trained_model(root / "run")

@@ -1,0 +1,74 @@
+"""The two velocity sources on a whole sequence, frame by frame (docs/design.md §8).
+
+`network_predictions` runs CV-RDCNet on every frame with the run's own cube config and
+normalisation; `doppler_lsq_predictions` runs the classical path (CFAR/DoA point cloud ->
+REVE-style RANSAC-LSQ, unfolded by the detector's wrap test). `egovel_jax.fusion` feeds both to
+the filter; `egovel_jax.sigma_calibration` and `experiments.tune_filter` use the network's.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from . import coloradar
+from .inference import TrainedModel, predict
+from .parallel import row_batches
+from .radar import make_cube_fn
+
+
+def network_predictions(
+    seq: coloradar.Sequence, model: TrainedModel, *, batch_size: int = 8, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """The network's mean (N, 3) and covariance (N, 3, 3) in m/s for every frame of `seq`.
+
+    Cubes are formed with the run's own cube config and normalisation, exactly as in training.
+    """
+    cube_fn = make_cube_fn(seq.calib, model.cube)
+    inv_scale = (1.0 / model.norm.cube_scale).astype(np.float32)[:, None, None]
+    means, covs = [], []
+    bar = tqdm(
+        total=seq.num_frames, desc=f"CV-RDCNet {seq.name}", unit="frame", disable=not progress
+    )
+    for idx in row_batches(np.arange(seq.num_frames), batch_size):
+        # The short last batch repeats its last frame up to the full size, so the cube and the
+        # network compile once per sequence instead of again for the tail.
+        adc = np.stack([seq.adc_frame_raw(i) for i in idx])
+        adc = np.concatenate([adc, np.repeat(adc[-1:], batch_size - len(idx), axis=0)])
+        cubes = np.asarray(cube_fn(adc)) * inv_scale
+        m, c = predict(model, cubes, batch_size=batch_size)
+        means.append(m[: len(idx)])
+        covs.append(c[: len(idx)])
+        bar.update(len(idx))
+    bar.close()
+    return np.concatenate(means), np.concatenate(covs)
+
+
+def doppler_lsq_predictions(
+    seq: coloradar.Sequence, *, batch_size: int = 8, seed: int = 0, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """The classical estimate per frame: CFAR/DoA point cloud -> REVE RANSAC-LSQ.
+
+    Returns:
+        mean (N, 3) and covariance (N, 3, 3), NaN where the estimator reports failure.
+    """
+    from .baselines import detector_config, doppler_lsq
+    from .radar import make_detector
+
+    detector = make_detector(seq.calib)
+    config = detector_config(2.0 * seq.calib.waveform.max_unambiguous_velocity)
+    key = jax.random.key(seed)
+    means, covs = [], []
+    bar = tqdm(
+        total=seq.num_frames, desc=f"doppler_lsq {seq.name}", unit="frame", disable=not progress
+    )
+    for idx in row_batches(np.arange(seq.num_frames), batch_size):
+        adc = np.stack([seq.adc_frame_raw(i) for i in idx])
+        key, sub = jax.random.split(key)
+        est = doppler_lsq(detector(adc), sub, config)
+        means.append(np.asarray(est.velocity, np.float64))
+        covs.append(np.asarray(est.covariance, np.float64))
+        bar.update(len(idx))
+    bar.close()
+    return np.concatenate(means), np.concatenate(covs)
