@@ -132,12 +132,5 @@ def filter_config(a, **fields):
     """The `FuseConfig` of the arguments `add_filter_arguments` added, plus `fields`."""
     from egovel_jax.fusion import FuseConfig
 
-    return FuseConfig(
-        init=a.init,
-        imu=a.imu,
-        imu_noise=a.imu_noise,
-        robust=a.robust,
-        update=a.update,
-        correlated_noise=a.correlated_noise,
-        **fields,
-    )
+    flags = ("init", "imu", "imu_noise", "robust", "update", "correlated_noise")
+    return FuseConfig(**{name: getattr(a, name) for name in flags}, **fields)
