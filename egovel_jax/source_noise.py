@@ -391,7 +391,7 @@ def calibrate_from_dataset(
         frame_interval = _frame_interval(ds.timestamp[rows], runs)
         net_m, net_c, lsq_m, lsq_c = [], [], [], []
         detector = make_detector(ds.calib) if classical else None
-        lsq_config = detector_config(2.0 * ds.calib.waveform.max_unambiguous_velocity)
+        lsq_config = detector_config(float(detector.prep.velocity_period)) if classical else None
         key = jax.random.key(0)
         batch = 8
         bar = tqdm(total=rows.size, desc="source noise", unit="frame", disable=not progress)

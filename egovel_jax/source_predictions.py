@@ -57,7 +57,7 @@ def doppler_lsq_predictions(
     from .radar import make_detector
 
     detector = make_detector(seq.calib)
-    config = detector_config(2.0 * seq.calib.waveform.max_unambiguous_velocity)
+    config = detector_config(float(detector.prep.velocity_period))
     key = jax.random.key(seed)
     means, covs = [], []
     bar = tqdm(

@@ -408,7 +408,7 @@ def detector_config(velocity_period: float, **fields) -> DopplerLsqConfig:
     2 cm/s (median), with no change on the walks.
 
     Args:
-        velocity_period: 2 v_max of the radar, m/s (`2 * calib.waveform.max_unambiguous_velocity`).
+        velocity_period: 2 v_max of the radar, m/s (the detector's `prep.velocity_period`).
         **fields: further `DopplerLsqConfig` fields.
     """
     return DopplerLsqConfig(unwrap="detection", velocity_period=float(velocity_period), **fields)
