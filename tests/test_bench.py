@@ -142,6 +142,7 @@ def test_filter_bench_compares_the_same_filter(results, tmp_path):
     assert r["versions"]["jax"] and r["load_average_start"] and r["machine"]["cpu_model"]
 
 
+@pytest.mark.slow  # its fixture runs every benchmark, 40-60 s on 2 cores: `make test-slow`
 def test_cube_bench_matches_numpy(results, tmp_path):
     r = _check_json(tmp_path, "cube", results["cube"])
     (row,) = r["results"]
@@ -151,6 +152,7 @@ def test_cube_bench_matches_numpy(results, tmp_path):
         bench_cube.run(sizes=("huge",))
 
 
+@pytest.mark.slow  # its fixture runs every benchmark, 40-60 s on 2 cores: `make test-slow`
 def test_network_bench_counts_flops(results, tmp_path):
     r = _check_json(tmp_path, "network", results["network"])
     c = r["configs"]["cpu"]
@@ -166,6 +168,7 @@ def test_network_bench_counts_flops(results, tmp_path):
     assert 0 < t["fraction_of_conv_peak"] and r["conv_peak"]["flops_per_s"] > 0
 
 
+@pytest.mark.slow  # its fixture runs every benchmark, 40-60 s on 2 cores: `make test-slow`
 def test_sim_bench(results, tmp_path):
     r = _check_json(tmp_path, "sim", results["sim"])
     (s,) = r["synthesis"]
@@ -175,6 +178,7 @@ def test_sim_bench(results, tmp_path):
         bench_sim.run(frames=0)
 
 
+@pytest.mark.slow  # its fixture runs every benchmark, 40-60 s on 2 cores: `make test-slow`
 def test_report_renders_every_section(results, tmp_path):
     suite = {
         "generated": "2026-01-01T00:00:00Z",

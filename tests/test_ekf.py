@@ -502,6 +502,8 @@ def _loss(params, inputs, init, z_true):
     return jnp.mean(err) - 1e-3 * out.log_likelihood
 
 
+@pytest.mark.slow  # 25-30 s; the gradient against differences also in test_ekf_optimized and
+# test_ekf_updates (each update): `make test-slow`
 def test_grad_through_a_sequence_matches_finite_differences(x64):
     seq = simulate(
         DURATION, radar_std=0.05, vary_radar_cov=True, seed=4, b_a0=(0.03, 0.0, -0.02), **NOISE
