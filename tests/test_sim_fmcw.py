@@ -8,6 +8,7 @@ the wavelength at the centre of the sampled sweep, f0 + S N / 2 fs).
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from egovel_jax.coloradar import read_calib, write_calib
 from egovel_jax.coloradar.types import SPEED_OF_LIGHT as C
@@ -279,5 +280,9 @@ def test_thermal_noise_level_and_quantisation():
     assert g.std() == pytest.approx(2.0, rel=0.01)
     kurt = np.mean((g - g.mean()) ** 4) / g.var() ** 2
     assert kurt == pytest.approx(3.0, abs=0.05)  # Gaussian, not uniform (1.8) or Laplace (6)
+    # The whole distribution, against scipy's normal CDF (the two halves, cosine and sine).
+    for part in (g[:200_000], g[200_000:]):
+        assert scipy.stats.kstest(part / 2.0, "norm").pvalue > 1e-3
+    assert abs(np.corrcoef(g[:200_000], g[200_000:])[0, 1]) < 0.01  # I and Q uncorrelated
     with pytest.raises(ValueError, match="needs a random generator"):
         Receiver(RECEIVER_MODEL)(zero, None)

@@ -651,13 +651,17 @@ class Receiver:
 def gaussian_float32(rng: np.random.Generator, shape, std: float) -> np.ndarray:
     """N(0, std^2) float32 samples by the Box-Muller transform of float32 uniforms.
 
-    Twice as fast as `Generator.standard_normal` for float32 on this workload; exact Gaussian
-    up to the 2^-24 resolution of the uniforms (tails cut at 5.8 sigma).
+    `r = std sqrt(-2 ln(1 - u1))`, `(r cos 2 pi u2, r sin 2 pi u2)`. Exact Gaussian up to the
+    2^-24 resolution of the uniforms (tails cut at 5.8 sigma). `1 - u1` is exact in float32
+    (u1 is a multiple of 2^-24 in [0, 1)), so `log` of it loses nothing against `log1p(-u1)`,
+    and numpy's float32 `log` is vectorised where `log1p` is not: 10 ms against 19 ms for a
+    frame's 1.6 M samples, 1.7x faster than `Generator.standard_normal` (float32, ziggurat).
     """
     n = int(np.prod(shape))
     half = (n + 1) // 2
     u = rng.random(2 * half, dtype=np.float32)
-    r = np.log1p(-u[:half])  # u < 1, so 1 - u > 0
+    r = np.subtract(np.float32(1.0), u[:half])  # in (0, 1]
+    np.log(r, out=r)
     r *= np.float32(-2.0 * std * std)
     np.sqrt(r, out=r)
     th = u[half:]
