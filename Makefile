@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 CONFIG ?= cpu
 
-.PHONY: setup test test-slow lint data train fuse evaluate bench demo clean
+.PHONY: setup test test-slow lint data train fuse evaluate bench demo demo-data demo-train demo-fuse clean
 
 # Re-install whenever pyproject.toml changes; the stamp keeps repeated `make test` fast.
 $(STAMP): pyproject.toml
@@ -32,6 +32,9 @@ SIM_DIR ?= data/sim
 DATASET ?= $(SIM_DIR)/dataset.h5
 CUBES ?= $(SIM_DIR)/cubes.h5
 TRAIN_FRAMES ?= 20000
+VAL_FRAMES ?= 2000
+CUBE_SEQ_SECONDS ?= 40
+DURATION_SCALE ?= 1
 
 # The default simulated set (the paper's train/val/test sequences as ADC files) and its frame
 # HDF5 (validation frames fit the sources' noise models), then the training set: $(TRAIN_FRAMES)
@@ -39,33 +42,52 @@ TRAIN_FRAMES ?= 20000
 # (about 11 GB and 55 min on 2 cores for 20,000 + 2,000 frames). All reuse what exists; delete
 # the files (or pass --force to the commands) to regenerate. A stopped cube build continues.
 data: $(STAMP)
-	$(PY) -m experiments.simulate --default-set --out $(SIM_DIR)
+	$(PY) -m experiments.simulate --default-set --duration-scale $(DURATION_SCALE) --out $(SIM_DIR)
 	$(PY) -m experiments.build_dataset --root $(SIM_DIR) --out $(DATASET)
-	$(PY) -m experiments.simulate_cubes --out $(CUBES) --train-frames $(TRAIN_FRAMES)
+	$(PY) -m experiments.simulate_cubes --out $(CUBES) --train-frames $(TRAIN_FRAMES) \
+		--val-frames $(VAL_FRAMES) --duration $(CUBE_SEQ_SECONDS)
 
 RUN_DIR ?= runs/$(CONFIG)
+EPOCHS ?=
 
 # Trains (or continues, after a kill) the run in $(RUN_DIR); CONFIG=paper for the paper's sizes.
 train: $(STAMP)
 	@test -f $(CUBES) || { echo "$(CUBES) missing: run 'make data' first"; exit 2; }
 	@test -f $(DATASET) || { echo "$(DATASET) missing: run 'make data' first"; exit 2; }
 	$(PY) -m experiments.train --config $(CONFIG) --data $(CUBES) --calibration-data $(DATASET) \
-		--out $(RUN_DIR) --resume
+		--out $(RUN_DIR) --resume $(if $(EPOCHS),--epochs $(EPOCHS))
 
 SEQ ?= outdoor0
 OUT ?= results
 
+# Sequences are looked up under $(SIM_DIR) (as simulated there by `make data`).
 fuse: $(STAMP)
-	$(PY) -m experiments.fuse --seq $(SEQ) --checkpoint $(RUN_DIR) --out $(OUT)/fuse
+	EGOVEL_SIM_DATA=$(SIM_DIR) $(PY) -m experiments.fuse --seq $(SEQ) --checkpoint $(RUN_DIR) \
+		--out $(OUT)/fuse
 
 evaluate: $(STAMP)
-	$(PY) -m experiments.evaluate --checkpoint $(RUN_DIR) --out $(OUT)
+	EGOVEL_SIM_DATA=$(SIM_DIR) $(PY) -m experiments.evaluate --checkpoint $(RUN_DIR) --out $(OUT)
 
-# Set up, simulate the default data, train the CPU model, fuse outdoor0 and print its table.
-demo: $(STAMP)
-	$(MAKE) data
-	$(MAKE) train
-	$(MAKE) fuse
+# The whole chain at a newcomer's size, in its own folders (about 15 min and 6 GB on 2 cores):
+# the default set at 15 % of its lengths, 1,600 + 200 training cubes in 10 s sequences, two
+# epochs of the CPU model, then outdoor0 fused and its table printed. It shows the pipeline
+# working, not the accuracy: that needs `make data` and `make train` at their defaults.
+DEMO_DIR ?= data/demo
+DEMO_RUN ?= runs/demo
+DEMO_OUT ?= results/demo
+DEMO := SIM_DIR=$(DEMO_DIR) RUN_DIR=$(DEMO_RUN) OUT=$(DEMO_OUT) DURATION_SCALE=0.15 \
+	TRAIN_FRAMES=1600 VAL_FRAMES=200 CUBE_SEQ_SECONDS=10 EPOCHS=2 CONFIG=cpu
+
+demo-data: $(STAMP)
+	$(MAKE) data $(DEMO)
+
+demo-train: $(STAMP)
+	$(MAKE) train $(DEMO)
+
+demo-fuse: $(STAMP)
+	$(MAKE) fuse $(DEMO)
+
+demo: demo-data demo-train demo-fuse
 
 # Benchmark suite (about 6-9 min on 2 cores): writes bench/results.json and BENCHMARKS.md.
 bench: $(STAMP)

@@ -3,13 +3,14 @@
     python -m bench.bench_demo [--workdir DIR] [--keep] [--results bench/results.json]
                                [--report BENCHMARKS.md]
 
-`make demo` is `make data`, `make train` and `make fuse` (after `make setup`). This runs those
-four targets back to back, exactly as `make demo` does, but with the simulated data, the run
-and the outputs in a fresh folder (`SIM_DIR`, `RUN_DIR`, `OUT` on the make command line and
-`EGOVEL_SIM_DATA` for the sequence lookup of `fuse`), so nothing already on disk is reused and
-the project's own `data/`, `runs/` and `results/` are untouched. Each stage is timed on its own;
-the total is their sum. A stage that fails stops the run and is recorded as such (no time is
-reported for an unfinished demo). The folder (about 6 GB) is deleted afterwards unless `--keep`.
+`make demo` is `make demo-data`, `make demo-train` and `make demo-fuse` (after `make setup`):
+`data`, `train` and `fuse` at the demo's size. This runs those targets back to back, exactly
+as `make demo` does, but with the simulated data, the run and the outputs in a fresh folder
+(`DEMO_DIR`, `DEMO_RUN`, `DEMO_OUT` on the make command line), so nothing already on disk is
+reused and the project's own `data/`, `runs/` and `results/` are untouched. Each stage is
+timed on its own; the total is their sum. A stage that fails stops the run and is recorded as
+such (no time is reported for an unfinished demo). The folder (about 6 GB) is deleted
+afterwards unless `--keep`.
 
 It takes about as long as `make demo` (minutes), so `make bench` does not run it; the date of
 the measurement is stored with it.
@@ -31,13 +32,14 @@ from bench import _timing
 
 
 def stages(workdir: Path) -> list[tuple[str, list[str]]]:
+    """`make demo`'s own stages (demo-data, demo-train, demo-fuse), in `workdir`'s folders."""
     sim, run, out = workdir / "sim", workdir / "run", workdir / "out"
-    common = [f"SIM_DIR={sim}", f"RUN_DIR={run}", f"OUT={out}"]
+    common = [f"DEMO_DIR={sim}", f"DEMO_RUN={run}", f"DEMO_OUT={out}"]
     return [
         ("setup", ["make", "setup"]),
-        ("data", ["make", "data", *common]),
-        ("train", ["make", "train", *common]),
-        ("fuse", ["make", "fuse", *common]),
+        ("data", ["make", "demo-data", *common]),
+        ("train", ["make", "demo-train", *common]),
+        ("fuse", ["make", "demo-fuse", *common]),
     ]
 
 

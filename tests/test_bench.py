@@ -227,7 +227,8 @@ def test_demo_timer_reports_no_total_when_a_stage_fails(monkeypatch, tmp_path):
     real = bench_demo.stages(tmp_path)
     assert [name for name, _ in real] == ["setup", "data", "train", "fuse"]
     for _, cmd in real[1:]:  # fresh folders, never the project's data/, runs/, results/
-        assert f"SIM_DIR={tmp_path / 'sim'}" in cmd and f"RUN_DIR={tmp_path / 'run'}" in cmd
+        assert cmd[1].startswith("demo-")
+        assert f"DEMO_DIR={tmp_path / 'sim'}" in cmd and f"DEMO_RUN={tmp_path / 'run'}" in cmd
     monkeypatch.setattr(
         bench_demo, "stages", lambda w: [("a", ["true"]), ("b", ["false"]), ("c", ["true"])]
     )
@@ -238,3 +239,26 @@ def test_demo_timer_reports_no_total_when_a_stage_fails(monkeypatch, tmp_path):
     res = bench_demo.run_demo(tmp_path / "w2", log=lambda *a: None)
     assert "error" not in res
     np.testing.assert_allclose(res["total_s"], sum(s["wall_s"] for s in res["stages"]))
+
+
+def test_make_demo_stays_in_its_own_folders(tmp_path):
+    """`make demo`'s commands (make -n: printed, not run) read and write only the demo's data,
+    run and output folders, at the demo's size."""
+    import shutil
+    import subprocess
+
+    if shutil.which("make") is None:
+        pytest.skip("no make on this machine")
+    root = Path(__file__).resolve().parents[1]
+    dirs = [f"DEMO_DIR={tmp_path}/sim", f"DEMO_RUN={tmp_path}/run", f"DEMO_OUT={tmp_path}/out"]
+    printed = subprocess.run(["make", "-n", "-s", "demo", *dirs], cwd=root, check=True,
+                             capture_output=True, text=True).stdout  # fmt: skip
+    commands = [c for c in printed.replace("\\\n", " ").splitlines() if "experiments." in c]
+    assert [c.split("-m ")[1].split()[0] for c in commands] == [
+        "experiments.simulate", "experiments.build_dataset", "experiments.simulate_cubes",
+        "experiments.train", "experiments.fuse",
+    ]  # fmt: skip
+    for c in commands:
+        assert "data/sim" not in c and "runs/" not in c and "results/" not in c, c
+    assert "--train-frames 1600" in commands[2] and "--epochs 2" in commands[3]
+    assert f"EGOVEL_SIM_DATA={tmp_path}/sim" in commands[4]
