@@ -93,6 +93,10 @@ def _header(results: dict) -> list[str]:
         f"{(_get(results, 'git', 'commit') or '?')[:10]}"
         f"{' (uncommitted changes)' if _get(results, 'git', 'dirty') else ''}."
     )
+    kept = results.get("kept_from_previous") or []
+    if kept:
+        dates = ", ".join(f"`{k}` {_get(results, 'benchmarks', k, 'date') or '?'}" for k in kept)
+        L.append(f"- Kept from an earlier run (`--only` did not re-run them): {dates}.")
     L.append(
         f"- Machine: {m.get('cpu_model', '?')}, {m.get('logical_cores', '?')} logical cores, "
         f"{m.get('platform', '?')}, no GPU (`{v.get('jax_backend', '?')}` backend)."

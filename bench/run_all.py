@@ -8,7 +8,8 @@ this order: `filter` (bench_filter), `filter_small_loops` (the same with XLA:CPU
 while loop into one kernel, see below), `cube`, `network`, `sim`. A benchmark that fails is
 recorded with its error and the others still run; the exit status is then 1. The `demo` entry
 (`bench.bench_demo`, run separately: `make demo` takes longer than the suite) is kept from the
-previous results file.
+previous results file, and so are the benchmarks that `--only` leaves out (not after a
+`--quick` run: smoke figures never mix with real ones).
 
 `filter_small_loops` sets `XLA_FLAGS=--xla_backend_extra_options=
 xla_cpu_small_while_loop_byte_threshold=1000000000` for its process. XLA:CPU runs every fused
@@ -104,6 +105,12 @@ def run_suite(names, quick: bool, previous: dict | None = None, log=print) -> di
     results["suite_wall_s"] = time.perf_counter() - t0
     if previous and "demo" in previous:
         results["demo"] = previous["demo"]
+    # `--only` re-runs some benchmarks: the others keep their previous figures (each carries
+    # its own date, and the report lists which were kept).
+    kept = {k: v for k, v in ((previous or {}).get("benchmarks") or {}).items() if k not in names}
+    if kept and not quick:
+        results["benchmarks"] = {**kept, **results["benchmarks"]}
+        results["kept_from_previous"] = sorted(kept)
     return results
 
 

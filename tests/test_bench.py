@@ -221,6 +221,20 @@ def test_run_all_records_a_failing_benchmark_and_keeps_the_demo(monkeypatch, tmp
     out = run_all.run_suite(["cube"], quick=True, previous={"demo": {"total_s": 1.0}}, log=print)
     assert out["demo"] == {"total_s": 1.0} and out["benchmarks"] == {"cube": {"benchmark": "cube"}}
     assert out["load_average_end"] and out["machine"]["logical_cores"] >= 1
+    # `--only sim` keeps the other benchmarks' previous figures, and the report says so; a
+    # quick (smoke) run never mixes with them.
+    previous = {"benchmarks": {"cube": {"benchmark": "cube", "date": "D0"},
+                               "sim": {"benchmark": "sim", "date": "D0"}}}  # fmt: skip
+    out = run_all.run_suite(["sim"], quick=False, previous=previous, log=print)
+    assert out["benchmarks"] == {"cube": {"benchmark": "cube", "date": "D0"},
+                                 "sim": {"benchmark": "sim"}}  # fmt: skip
+    assert out["kept_from_previous"] == ["cube"]
+    kept_line = "- Kept from an earlier run (`--only` did not re-run them): `cube` D0."
+    assert kept_line in report._header(out)
+    quick = run_all.run_suite(["sim"], quick=True, previous=previous, log=print)
+    assert (
+        quick["benchmarks"] == {"sim": {"benchmark": "sim"}} and "kept_from_previous" not in quick
+    )
 
 
 def test_demo_timer_reports_no_total_when_a_stage_fails(monkeypatch, tmp_path):
