@@ -49,6 +49,7 @@ EFFECTS = {
     "stamp_jitter": False,
     "imu_scale_misalignment": False,
     "imu_impulses": False,
+    "coupling_drift": False,
     "gt_noise": False,
     "extrinsic_error": True,
     "stamp_offset": True,

@@ -154,3 +154,40 @@ def test_heel_strikes_and_paving_joints():
     assert joints.size == pytest.approx(abs(s[1] - s[0]) / PAVING_JOINT_SPACING, abs=1.5)
     quiet = SequenceSimulator("outdoors_run0", SimConfig(duration=8.0, imu_impulses=False))
     assert np.abs(quiet.imu()[1].vibration_accel).max() == 0.0
+
+
+def test_coupling_drift_grows_from_the_calib_value_at_its_documented_rate():
+    """The leakage of frame i is the calib file's times `1 + t_i / 60 s * delta` per channel
+    (`coupling_gain`), exactly as the receiver adds it (checked on int16 output against the
+    receiver's formula with numpy), with delta 2 % rms per minute (192 channels)."""
+    from egovel_jax.sim.fmcw import Receiver
+    from egovel_jax.sim.generate import COUPLING_DRIFT_PER_MINUTE
+
+    sim = SequenceSimulator(
+        "outdoors_run0", SimConfig.noiseless(duration=30.0, coupling_drift=True)
+    )
+    assert (
+        SequenceSimulator("outdoors_run0", SimConfig.noiseless(duration=0.4)).coupling_gain(1)
+        is None
+    )
+    np.testing.assert_array_equal(sim.coupling_gain(0), 1.0)
+    i = sim.num_frames - 1
+    minutes = (sim.radar_times[i] - sim.radar_times[0]) / 60.0
+    g = sim.coupling_gain(i)
+    rms = np.sqrt(np.mean(np.abs(g - 1.0) ** 2))
+    assert rms == pytest.approx(COUPLING_DRIFT_PER_MINUTE * minutes, rel=0.15)  # 192 draws
+    # Halfway, half the drift: linear in time.
+    h = i // 2
+    frac = (sim.radar_times[h] - sim.radar_times[0]) / (sim.radar_times[i] - sim.radar_times[0])
+    np.testing.assert_allclose(sim.coupling_gain(h) - 1.0, frac * (g - 1.0), rtol=1e-9)
+    # The receiver adds g * coupling (then the channel errors): an all-zero signal shows it.
+    model = sim.receiver.model
+    receiver = Receiver(model, thermal_noise=False)
+    x = np.zeros((GEOM.num_tx, GEOM.num_rx, GEOM.num_loops, GEOM.num_samples), np.complex64)
+    got = receiver(x, None, coupling_gain=g).astype(np.float64)
+    want = g[:, :, None, None] * (model.coupling * model.error_factor())[:, :, None, :]
+    want = np.clip(np.rint(np.stack([want.real, want.imag], -1)), -32768, 32767)
+    assert np.max(np.abs(got - want)) <= 1.0  # float32 rounding at the .5 boundaries
+    assert np.mean(got != want) < 1e-3
+    undrifted = receiver(x, None).astype(np.float64)
+    assert np.abs(got - undrifted).max() > 1.0  # the drift is visible in the counts

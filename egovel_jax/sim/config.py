@@ -74,6 +74,10 @@ class SimConfig(NamedTuple):
             the grade's datasheet size (`imu.SCALE_MISALIGNMENT`), with the IMU noise.
         imu_impulses: with the IMU noise, heel strikes on the walks and paving joints under
             the longboard (`imu.HEEL_STRIKES`, `imu.PAVING_JOINTS`).
+        coupling_drift: with the channel errors, the TX-to-RX leakage drifts from the calib
+            file's value by `generate.COUPLING_DRIFT_PER_MINUTE` (2 %) rms per channel and
+            minute, linearly from the first frame, so the cube's coupling subtraction leaves a
+            growing residual at near range.
 
     A set's calib folder holds one mounting and one ADC level: sequences with other values
     go under another root (`ensure_calib` refuses to mix them).
@@ -104,6 +108,7 @@ class SimConfig(NamedTuple):
     stamp_offset: bool = False
     imu_scale_misalignment: bool = True
     imu_impulses: bool = True
+    coupling_drift: bool = True
 
     @classmethod
     def foreign(cls, **overrides) -> SimConfig:
@@ -135,7 +140,7 @@ class SimConfig(NamedTuple):
     def noiseless(cls, **overrides) -> SimConfig:
         """Every error the calib files do not describe off (the world and the motion stay the
         same): noise, jitter, and the sensor model's departures from what the estimators
-        assume (element patterns, near field, extrinsic error, stamp offset).
+        assume (element patterns, near field, extrinsic error, stamp offset, coupling drift).
 
         The receiver's channel errors and coupling stay on: they are deterministic, and the
         set's calib/ describes them, so written frames stay consistent with it.
@@ -149,6 +154,7 @@ class SimConfig(NamedTuple):
             near_field=False,
             extrinsic_error=False,
             stamp_offset=False,
+            coupling_drift=False,
         )
         kw.update(overrides)
         return cls(**kw)

@@ -577,8 +577,11 @@ class ReceiverModel(NamedTuple):
 class Receiver:
     """Applies channel errors and coupling, adds thermal noise, quantises to int16 (I, Q last).
 
-    raw[m, q, l, n] = (x[m, q, l, n] + coupling[m, q, n]) * G[m, q] exp(+j 2 pi dF[m, q] n / N)
-                      + noise,  then rounded to the nearest integer and clipped to int16,
+    raw[m, q, l, n] = (x[m, q, l, n] + g[m, q] coupling[m, q, n])
+                      * G[m, q] exp(+j 2 pi dF[m, q] n / N) + noise,
+    then rounded to the nearest integer and clipped to int16,
+
+    g the frame's coupling gain (1, or the coupling drift's),
 
     the exact inverse of docs/design.md §3's correction
     `x *= (P[0] / P[tx, rx]) exp(-j 2 pi (F[tx, rx] - F[0]) (slope / cal_slope)(cal_fs / fs) n / N)`
@@ -609,7 +612,9 @@ class Receiver:
             self._coupling = None
         self._buf: np.ndarray | None = None
 
-    def __call__(self, x: np.ndarray, noise_rng, threads: int = 1) -> np.ndarray:
+    def __call__(
+        self, x: np.ndarray, noise_rng, threads: int = 1, coupling_gain: np.ndarray | None = None
+    ) -> np.ndarray:
         """x: (M, Q, L, N) complex (any strides) -> int16 (M, Q, L, N, 2).
 
         Args:
@@ -617,7 +622,13 @@ class Receiver:
             noise_rng: a Generator, or a callable m -> Generator giving TX m's noise stream
                 (the result is then independent of `threads`); unused without thermal noise.
             threads: split the TX rows over this many threads.
+            coupling_gain: (M, Q) complex, this frame's leakage relative to the model's (the
+                coupling drift: the calib file holds the model's); None: exactly the model's.
         """
+        if coupling_gain is not None and self._coupling is not None:
+            coupling = self._coupling * np.asarray(coupling_gain, np.complex64)[:, :, None, None]
+        else:
+            coupling = self._coupling
         if self.thermal_noise and noise_rng is None:
             raise ValueError("Receiver: thermal noise needs a random generator")
         if self._buf is None or self._buf.shape != x.shape:
@@ -633,7 +644,7 @@ class Receiver:
             b = buf[m0:m1]
             if self._factor is not None:
                 np.multiply(x[m0:m1], self._factor[m0:m1], out=b)
-                b += self._coupling[m0:m1]
+                b += coupling[m0:m1]
             else:
                 b[...] = x[m0:m1]
             iq = b.view(np.float32).reshape(b.shape + (2,))

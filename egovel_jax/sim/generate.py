@@ -180,6 +180,13 @@ class SequenceSimulator:
             self.p_base_cascade = self.p_base_cascade + dp
         self.R_base_imu, self.p_base_imu = T_bi.rotation, np.asarray(T_bi.translation)
         self.patterns = element_patterns(calib_seed) if config.element_patterns else None
+        # Coupling drift: per channel, the leakage's relative change per minute of recording
+        # (the calib file holds it at the first frame).
+        self.coupling_drift = (
+            coupling_drift_rates(self._rng(12), *receiver_model.coupling.shape[:2])
+            if config.coupling_drift and config.channel_errors
+            else None
+        )
 
         seed = config.seed
         d = config.duration
@@ -317,7 +324,18 @@ class SequenceSimulator:
             if self.config.adc_scale != 1.0:  # the gain ahead of the ADC (noise: the receiver)
                 np.multiply(x, np.float32(self.config.adc_scale), out=x)
             # One noise stream per (frame, TX): frames and threads can run in any order.
-            return self.receiver(x, lambda m: self._rng(7, i, m), threads=self.threads)
+            return self.receiver(
+                x, lambda m: self._rng(7, i, m), threads=self.threads,
+                coupling_gain=self.coupling_gain(i),
+            )  # fmt: skip
+
+    def coupling_gain(self, i: int) -> np.ndarray | None:
+        """(tx, rx) complex leakage of frame i relative to the calib file's (coupling drift):
+        `1 + (t_i - t_0) / 60 s * delta`, `delta` from `coupling_drift_rates`; None without it."""
+        if self.coupling_drift is None:
+            return None
+        minutes = (self.radar_times[i] - self.radar_times[0]) / 60.0
+        return 1.0 + minutes * self.coupling_drift
 
     def adc_frame_complex(self, i: int, paths: FramePaths | None = None) -> np.ndarray:
         """Frame i before the receiver: complex64 (tx, rx, chirp, sample), calibrated domain."""
@@ -467,6 +485,20 @@ FRAME_STATS = (
     "floor_energy_fraction",
     "clipped_fraction",
 )
+
+
+#: Coupling drift, rms per channel and minute: 2 % of the leakage (1.1 degrees in phase). The
+#: board's TX-to-RX leakage moves with temperature; the release measured it once per board.
+COUPLING_DRIFT_PER_MINUTE = 0.02
+
+
+def coupling_drift_rates(
+    rng: np.random.Generator, num_tx: int, num_rx: int, rms: float = COUPLING_DRIFT_PER_MINUTE
+) -> np.ndarray:
+    """(tx, rx) complex drift rates per minute, circular normal with E|delta|^2 = rms^2."""
+    return (rms / np.sqrt(2.0)) * (
+        rng.standard_normal((num_tx, num_rx)) + 1j * rng.standard_normal((num_tx, num_rx))
+    )
 
 
 def frame_stats(fp: FramePaths) -> dict:
