@@ -79,53 +79,30 @@ def apply_map(m: SigmaMap, cov: jax.Array) -> jax.Array:
 
 
 class CalibrationProblem(NamedTuple):
-    """Stacked sequences for the fit: inputs with the network's raw covariances, starts, params,
-    and per sequence the factors fusion multiplies the mapped covariance by (its correlation-
-    time inflation, `fusion.source_inflation`), so the map is fitted in the filter it is used
-    in: R_k = apply_map(Sigma_k) * inflation, elementwise."""
+    """Stacked sequences for the fit: inputs with the network's raw covariances, starts, params."""
 
     inputs: ekf.FilterInputs  # leading (S,)
     init: ekf.FilterInit  # leading (S,)
     params: ekf.FilterParams  # shared; network-covariance mode, scale 1, robust rules off
-    inflation: jax.Array  # (S, 3, 3)
 
 
 def stack_problem(
-    inputs: Sequence[ekf.FilterInputs],
-    inits: Sequence[ekf.FilterInit],
-    params: ekf.FilterParams,
-    inflation: Sequence[np.ndarray] | None = None,
+    inputs: Sequence[ekf.FilterInputs], inits: Sequence[ekf.FilterInit], params: ekf.FilterParams
 ) -> CalibrationProblem:
-    """Stack sequences; `inflation` (one (3, 3) per sequence) defaults to ones (white errors)."""
     stacked = ekf.stack_filter_inputs(list(inputs))
     init = jax.tree.map(lambda *x: jnp.stack(x), *inits)
-    dtype = stacked.radar_covariance.dtype
-    if inflation is None:
-        factors = jnp.ones((len(inputs), 3, 3), dtype)
-    else:
-        factors = jnp.asarray(np.stack([np.asarray(f, np.float64) for f in inflation]), dtype)
-        if factors.shape != (len(inputs), 3, 3) or not bool(jnp.all(factors > 0)):
-            raise ValueError(
-                f"inflation: expected {len(inputs)} positive (3, 3) factors, found shape "
-                f"{factors.shape}"
-            )
-    return CalibrationProblem(stacked, init, params, factors)
-
-
-def _mapped(m: SigmaMap, inputs: ekf.FilterInputs, inflation: jax.Array) -> ekf.FilterInputs:
-    """The filter inputs with R_k = apply_map(Sigma_k) * inflation (as fusion forms them)."""
-    cov = apply_map(m, inputs.radar_covariance)
-    return inputs._replace(radar_covariance=cov * inflation[None].astype(cov.dtype))
+    return CalibrationProblem(stacked, init, params)
 
 
 def negative_log_likelihood(m: SigmaMap, problem: CalibrationProblem) -> jax.Array:
     """Mean over applied frames of the filter's negative innovation log-likelihood."""
 
-    def one(inputs, init, inflation):
-        out = ekf.run_filter(problem.params, _mapped(m, inputs, inflation), init)
+    def one(inputs, init):
+        mapped = inputs._replace(radar_covariance=apply_map(m, inputs.radar_covariance))
+        out = ekf.run_filter(problem.params, mapped, init)
         return out.log_likelihood, jnp.sum(out.radar_applied.astype(out.log_likelihood.dtype))
 
-    ll, frames = jax.vmap(one)(problem.inputs, problem.init, problem.inflation)
+    ll, frames = jax.vmap(one)(problem.inputs, problem.init)
     return -jnp.sum(ll) / jnp.maximum(jnp.sum(frames), 1)
 
 
@@ -205,12 +182,13 @@ def consistency(cov: np.ndarray, mean: np.ndarray, truth: np.ndarray) -> dict:
 def _filter_nis_sums(m: SigmaMap, problem: CalibrationProblem):
     # Module-level and jitted once: the map is an argument, not a closure, so the before and
     # after reports of `calibrate_run` share one compilation.
-    def one(inputs, init, inflation):
-        out = ekf.run_filter(problem.params, _mapped(m, inputs, inflation), init)
+    def one(inputs, init):
+        mapped = inputs._replace(radar_covariance=apply_map(m, inputs.radar_covariance))
+        out = ekf.run_filter(problem.params, mapped, init)
         applied = out.radar_applied.astype(out.radar_nis.dtype)
         return jnp.sum(out.radar_nis * applied), jnp.sum(applied)
 
-    return jax.vmap(one)(problem.inputs, problem.init, problem.inflation)
+    return jax.vmap(one)(problem.inputs, problem.init)
 
 
 def filter_nis(m: SigmaMap, problem: CalibrationProblem) -> float:
@@ -225,42 +203,37 @@ def calibrate_run(
     config: FitConfig = FitConfig(),
     *,
     progress: bool = True,
-    correlated_noise: str = "network",
 ) -> tuple[SigmaMap, dict]:
     """Fit the run's map on `sequences` (training/validation runs with ground truth), starting
     from its validation Sigma scale, and store it with the run (`sigma_map.json`).
 
     The filter is the paper's EKF started from the truth (robust rules off: they would adapt to
     the very miscalibration being fitted), in network-covariance mode with the map in place of
-    the scalar scale, and each sequence's R multiplied by the correlation-time inflation fusion
-    applies with `FuseConfig(correlated_noise=correlated_noise)` (the default: fusion's), so
-    the map is not fitted to a filter that counts a persistent error once per frame and then
-    used in one that does not. The report records the factors.
+    the scalar scale.
     """
     from . import coloradar
     from .dataset import target_velocity
-    from .fusion import FuseConfig, filter_problem, source_inflation
+    from .fusion import FuseConfig, filter_problem
     from .inference import load_trained_model
     from .source_noise import SourceNoise
     from .source_predictions import network_predictions
 
     model = load_trained_model(run_dir)
     noise = SourceNoise.load(run_dir)
-    cfg = FuseConfig(init="groundtruth", robust=False, correlated_noise=correlated_noise)
-    inputs, inits, means, covs, truths, factors, params = [], [], [], [], [], [], None
+    cfg = FuseConfig(init="groundtruth", robust=False)
+    inputs, inits, means, covs, truths, params = [], [], [], [], [], None
     for name in sequences:
         seq = coloradar.open_sequence(name)
         mean, cov = network_predictions(seq, model, progress=progress)
         truth, ok, _ = target_velocity(seq)
         p = filter_problem(seq, mean, cov, cfg, noise)
-        factors.append(source_inflation(seq, noise, cfg))
         inputs.append(p.inputs)
         inits.append(p.init)
         means.append(mean)
         covs.append(cov)
         truths.append(np.where(ok[:, None], truth, np.nan))
         params = p.params._replace(network_cov_scale=p.params.network_cov_scale * 0 + 1.0)
-    problem = stack_problem(inputs, inits, params, factors)
+    problem = stack_problem(inputs, inits, params)
     start = SigmaMap.identity(scale=float(noise.network_cov_scale))
     fitted, history = fit_sigma_map(problem, start, config)
     mean, cov, truth = (np.concatenate(x) for x in (means, covs, truths))
@@ -282,8 +255,6 @@ def calibrate_run(
             "filter_nis_mean": filter_nis(fitted, problem),
         },  # fmt: skip
         "fit": dataclasses.asdict(config),
-        "correlated_noise": correlated_noise,
-        "inflation": [np.diag(f).tolist() for f in factors],
     }
     save(fitted, run_dir, report)
     log.info("sigma map for %s: %s; report %s", run_dir, fitted.to_dict(), report)

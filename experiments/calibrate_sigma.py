@@ -26,7 +26,6 @@ class CalibrateSigmaArgs:
     learning_rate: float = 0.05
     fit_power: bool = True
     progress: bool = True
-    correlated_noise: str = "network"
 
 
 def parse_args(argv: list[str] | None = None) -> CalibrateSigmaArgs:
@@ -48,27 +47,19 @@ def parse_args(argv: list[str] | None = None) -> CalibrateSigmaArgs:
         action="store_false",
         help="fit scale and floor only (the power stays 1)",
     )
-    p.add_argument(
-        "--correlated-noise",
-        choices=("network", "both", "off"),
-        default="network",
-        help="fit with the correlation-time inflation that fuse/evaluate use with the same flag "
-        "(default network: theirs)",
-    )
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
     if a.steps < 1 or not a.learning_rate > 0:
         p.error(f"--steps >= 1 and --learning-rate > 0, got {a.steps}, {a.learning_rate}")
     return CalibrateSigmaArgs(a.checkpoint, tuple(a.seqs), a.steps, a.learning_rate, a.fit_power,
-                              a.progress, a.correlated_noise)  # fmt: skip
+                              a.progress)  # fmt: skip
 
 
 def run(args: CalibrateSigmaArgs) -> None:
     from egovel_jax.sigma_calibration import FitConfig, calibrate_run
 
     config = FitConfig(args.steps, args.learning_rate, args.fit_power)
-    fitted, report = calibrate_run(args.checkpoint, args.seqs, config, progress=args.progress,
-                                   correlated_noise=args.correlated_noise)  # fmt: skip
+    fitted, report = calibrate_run(args.checkpoint, args.seqs, config, progress=args.progress)
     print(json.dumps({"map": fitted.to_dict(), **report}))
 
 

@@ -111,25 +111,3 @@ def test_fit_makes_an_overconfident_source_consistent_in_the_filter():
     nis_before, nis_after = sc.filter_nis(start, problem), sc.filter_nis(fitted, problem)
     # Measured 8.55 -> 3.0-4.2 (3 is consistent): the likelihood's optimum also weighs log det S.
     assert nis_before > 6.0 and abs(nis_after - 3.0) < 0.5 * abs(nis_before - 3.0)
-
-
-def test_the_fit_sees_fusion_s_inflation():
-    """The calibration problem multiplies the mapped R by each sequence's inflation, as fusion
-    does: with factors sqrt(f_i f_j), the objective equals the uninflated one at the map whose
-    scale and floor variance are multiplied by f (an exact identity of R)."""
-    base = _problem(np.array([0.1, 0.1, 0.05]), np.array([0.05, 0.05, 0.05]), seeds=(1,),
-                    duration=4.0)  # fmt: skip
-    f = np.array([4.0, 2.0, 1.0])
-    factors = np.sqrt(f[:, None] * f[None, :])
-    one = ([jax.tree.map(lambda x: x[0], base.inputs)], [jax.tree.map(lambda x: x[0], base.init)])
-    inflated = sc.stack_problem(*one, base.params, [factors])
-    m = sc.SigmaMap(jnp.log(jnp.array([1.5, 0.8, 1.0])), jnp.log(jnp.array([0.01, 0.02, 0.03])),
-                    jnp.ones(3))  # fmt: skip
-    log_f = jnp.log(jnp.asarray(f, jnp.float32))
-    moved = m._replace(log_scale=m.log_scale + log_f, log_floor=m.log_floor + 0.5 * log_f)
-    nll = jax.jit(sc.negative_log_likelihood)
-    with_inflation, moved_without = float(nll(m, inflated)), float(nll(moved, base))
-    assert with_inflation == pytest.approx(moved_without, rel=1e-5)
-    assert abs(with_inflation - float(nll(m, base))) > 0.05  # the factors matter (0.088)
-    with pytest.raises(ValueError, match="inflation: expected 1 positive"):
-        sc.stack_problem(*one, base.params, [-factors])
