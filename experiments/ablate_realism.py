@@ -13,7 +13,8 @@ simulator's exact truth (`mae`) and the pose-derived target (`mae_poses`).
 The cost of an effect to a method is `MAE(with it) - MAE(without it)` per axis, in m/s:
 positive where the effect makes the method worse. The runs are written to a temporary folder
 under `--out` and removed after they are scored (an ADC frame is 3.1 MB); `ablation.json`
-keeps every run's summary and `ablation.md` the table. Receiver thermal noise and channel
+keeps every run's summary (rewritten after each run: run the same command again to continue a
+killed ablation) and `ablation.md` the table. Receiver thermal noise and channel
 errors are not switchable here: the calib files hold the channel errors either way, and the
 simulator refuses to write frames without them (`SimConfig`).
 """
@@ -155,25 +156,58 @@ def _markdown(rows: list[dict], args: AblationArgs) -> str:
     return "\n".join(lines)
 
 
+def _finished(args: AblationArgs, meta: dict) -> dict:
+    """The runs of an earlier, interrupted ablation with the same duration, seed and checkpoint
+    (`ablation.json` is rewritten after every run); {} when there is none or it differs."""
+    path = args.out / "ablation.json"
+    if not path.is_file():
+        return {}
+    try:
+        earlier = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        log.warning("%s: not JSON; starting the ablation afresh", path)
+        return {}
+    if earlier.get("args") != meta:
+        log.info("%s: made with %s, not %s; starting afresh", path, earlier.get("args"), meta)
+        return {}
+    return earlier.get("runs", {})
+
+
+def _write_json(path: Path, report: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(report, indent=1))
+    tmp.replace(path)  # atomic: a kill leaves the previous complete file
+
+
 def run(args: AblationArgs) -> dict:
-    """Every (sequence, variant) run, scored; writes ablation.json and ablation.md."""
+    """Every (sequence, variant) run, scored; writes ablation.json and ablation.md.
+
+    `ablation.json` is rewritten after each run, so a killed ablation keeps its finished runs,
+    and running it again with the same duration, seed and checkpoint continues from them.
+    """
     require_checkpoint(args.checkpoint)
     args.out.mkdir(parents=True, exist_ok=True)
     names = [canonical_name(s) for s in args.seqs]
     variants = _variants(args.effects, args.seed)
-    runs: dict = {n: {} for n in names}
-    jobs = [(n, v) for n in names for v in variants]
+    meta = {"duration": args.duration, "seed": args.seed, "checkpoint": str(args.checkpoint)}
+    earlier = _finished(args, meta)
+    runs: dict = {**earlier, **{n: dict(earlier.get(n, {})) for n in names}}
+    jobs = [(n, v) for n in names for v in variants if v[0] not in runs[n]]
+    if len(jobs) < len(names) * len(variants):
+        log.info("continuing: %d runs done, %d to go", len(names) * len(variants) - len(jobs),
+                 len(jobs))  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="ablation-", dir=args.out) as tmp:
         for name, (label, change) in tqdm(jobs, desc="ablation", unit="run",
                                           disable=not args.progress):  # fmt: skip
             runs[name][label] = _score(name, label, change, args, Path(tmp))
+            _write_json(args.out / "ablation.json", {"args": meta, "runs": runs})
             log.info("%s %s done", name, label)
-    rows = cost_table(runs)
-    meta = {"duration": args.duration, "seed": args.seed, "checkpoint": str(args.checkpoint)}
-    report = {"args": meta, "runs": runs, "costs": rows}
-    (args.out / "ablation.json").write_text(json.dumps(report, indent=1))
+    # The table covers this command's effects; the file keeps every finished run.
+    wanted = {n: {label: runs[n][label] for label, _ in variants} for n in names}
+    rows = cost_table(wanted)
+    _write_json(args.out / "ablation.json", {"args": meta, "runs": runs, "costs": rows})
     (args.out / "ablation.md").write_text(_markdown(rows, args))
-    return {"runs": runs, "costs": rows}
+    return {"runs": wanted, "costs": rows}
 
 
 def main(argv=None) -> int:

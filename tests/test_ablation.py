@@ -4,6 +4,7 @@ stubbed (each is tested where it lives); the stub is a known function of the swi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -60,3 +61,34 @@ def test_bad_arguments_are_refused():
         A.AblationArgs(effects=("thermal_noise",))
     with pytest.raises(ValueError, match="--duration"):
         A.AblationArgs(duration=0.0)
+
+
+def test_a_killed_ablation_continues_from_its_finished_runs(tmp_path, monkeypatch):
+    """ablation.json is rewritten after every run; the same command again scores only the runs
+    still missing, and a file made with other arguments is not reused."""
+    calls, killed = [], []
+
+    def score(name, label, change, args, work):
+        calls.append(label)
+        if label == "extrinsic_error" and not killed:
+            killed.append(label)
+            raise RuntimeError("killed")  # stopped during the second run, the first time
+        return _fake_score(name, label, change, args, work)
+
+    monkeypatch.setattr(A, "_score", score)
+    monkeypatch.setattr(A, "require_checkpoint", lambda p: None)
+    args = A.AblationArgs(seqs=("outdoor0",), checkpoint=tmp_path, out=tmp_path / "out",
+                          duration=1.0, effects=("extrinsic_error",), progress=False)  # fmt: skip
+    with pytest.raises(RuntimeError, match="killed"):
+        A.run(args)
+    saved = json.loads((tmp_path / "out" / "ablation.json").read_text())
+    assert list(saved["runs"]["outdoors_run0"]) == ["reference"]  # the finished run survived
+    calls.clear()
+    result = A.run(args)
+    assert calls == ["extrinsic_error", A.SEED_YARDSTICK]  # the reference is not run again
+    costs = {r["effect"]: r["cost"] for r in result["costs"]}
+    np.testing.assert_allclose(costs["extrinsic_error"], [0.05, 0.1, 0.0], atol=1e-12)
+    # Another duration: nothing is reused.
+    calls.clear()
+    A.run(dataclasses.replace(args, duration=2.0))
+    assert calls == ["reference", "extrinsic_error", A.SEED_YARDSTICK]
