@@ -1,5 +1,7 @@
 """Complex Residual Block and CV-RDCNet (docs/design.md §6): gradients, structure, equivariance."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -161,3 +163,19 @@ def test_config_validation_and_shape_resolution():
     assert ModelConfig.from_dict(resolved.to_dict()) == resolved
     with pytest.raises(ValueError, match="unknown ModelConfig fields"):
         ModelConfig.from_dict({**resolved.to_dict(), "widht": 3})
+
+
+def test_input_phase_drop_makes_the_output_blind_to_each_cell_s_phase(rng):
+    """`input_phase="drop"`: rotating every input cell by its own random phase leaves the output
+    exactly as it was; with the paper's complex input ("keep") it does not."""
+    cube = crandn(rng, (2, 4, 8, 8))
+    rotated = cube * np.exp(1j * rng.uniform(0, 2 * np.pi, cube.shape)).astype(np.complex64)
+    outputs = {}
+    for phase in ("keep", "drop"):
+        model = CVRDCNet(dataclasses.replace(TINY, input_phase=phase), seed=0)
+        a, b = (np.asarray(model(jnp.asarray(c), train=False)[0]) for c in (cube, rotated))
+        outputs[phase] = np.max(np.abs(a - b)) / np.max(np.abs(a))
+    assert outputs["drop"] < 1e-5
+    assert outputs["keep"] > 1e-2
+    with pytest.raises(ValueError, match="input_phase"):
+        ModelConfig(name="bad", input_phase="ignore")

@@ -26,6 +26,7 @@ from .complex_ops import PADDING_MODES
 
 INPUT_COMPRESSIONS = ("log", "none")
 INPUT_NORMALISATIONS = ("frame", "dataset")
+INPUT_PHASES = ("keep", "drop")
 
 
 def _tuple2(name: str, value: Any) -> tuple[int, int]:
@@ -69,6 +70,11 @@ class ModelConfig:
             the ADC level or receiver gain of the board; "dataset" keeps only the dataset's
             fixed per-range scale (the training split's peak), as the paper's min-max
             normalisation does (checkpoints written before this option read as "dataset").
+        input_phase: "keep" (default, the paper's complex input) or "drop": each cell becomes
+            its (compressed) magnitude, a real value on the complex network. For the beam
+            input, whose beams already turned the array and TDM phases into magnitudes, a
+            cell's remaining phase is its scatterers' range phase, which carries no
+            ego-velocity; "drop" makes the output exactly invariant to it. An experiment.
         compression_floor, compression_scale: `log_compress`'s floor (in normalised input units:
             1 is the frame's RMS under "frame", where the median cell is ~0.6; under "dataset"
             the median cell is ~0.01) and scale.
@@ -102,6 +108,7 @@ class ModelConfig:
     cov_offdiag_bound: float = 5.0
     input_compression: str = "log"
     input_normalisation: str = "frame"
+    input_phase: str = "keep"
     compression_floor: float = 0.5
     compression_scale: float = 0.5
     head_init_scale: float = 0.1
@@ -152,6 +159,10 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.input_normalisation must be one of {INPUT_NORMALISATIONS}, got "
                 f"{self.input_normalisation!r}"
+            )
+        if self.input_phase not in INPUT_PHASES:
+            raise ValueError(
+                f"ModelConfig.input_phase must be one of {INPUT_PHASES}, got {self.input_phase!r}"
             )
         if not (self.compression_floor > 0 and self.compression_scale > 0):
             raise ValueError(

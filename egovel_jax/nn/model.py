@@ -101,6 +101,8 @@ class CVRDCNet(nnx.Module):
             cube = cops.log_compress(
                 cube, self.config.compression_floor, self.config.compression_scale
             )
+        if self.config.input_phase == "drop":
+            cube = cops.to_complex(cops.safe_abs(cube), jnp.zeros(cube.shape, cube.real.dtype))
         x = jnp.transpose(cube, (0, 2, 3, 1))  # range bins become the channel axis
         for i in range(self.config.num_blocks):
             x = getattr(self, f"block{i}")(x, train=train, sample_weight=sample_weight)
