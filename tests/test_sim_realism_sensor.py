@@ -191,3 +191,5 @@ def test_coupling_drift_grows_from_the_calib_value_at_its_documented_rate():
     assert np.mean(got != want) < 1e-3
     undrifted = receiver(x, None).astype(np.float64)
     assert np.abs(got - undrifted).max() > 1.0  # the drift is visible in the counts
+    # The truth file records the rates (what the calib file does not say).
+    np.testing.assert_array_equal(sim.truth()["coupling_drift_per_minute"], sim.coupling_drift)

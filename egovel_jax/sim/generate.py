@@ -31,6 +31,8 @@ Sensors and clocks (relative time tau = t - t0; t0 a Unix time per sequence):
   `T_base_cascade_true`: the simulated one (differs with `extrinsic_error`); `gravity`; the IMU
   noise parameters (`accel_noise_density`, ...); `accel_scale_misalignment`,
   `gyro_scale_misalignment` (3, 3): the S of the sensed (I + S) x;
+  `coupling_drift_per_minute` (tx, rx) complex: frame i's leakage is the calib file's times
+  `1 + (t_i - t_0) / 60 s * delta` (zeros without `coupling_drift`);
 - per frame (`FRAME_STATS`): `num_paths` (also as `total_paths`), `num_moving_paths` (also as
   `moving_paths`: paths on moving objects, their multipath ghosts included), `num_ghost_paths`,
   `num_floor_paths` (the clutter floor, `paths`), and the shares of the received power on them,
@@ -182,8 +184,9 @@ class SequenceSimulator:
         self.patterns = element_patterns(calib_seed) if config.element_patterns else None
         # Coupling drift: per channel, the leakage's relative change per minute of recording
         # (the calib file holds it at the first frame).
+        self.channel_shape = receiver_model.coupling.shape[:2]  # (tx, rx)
         self.coupling_drift = (
-            coupling_drift_rates(self._rng(12), *receiver_model.coupling.shape[:2])
+            coupling_drift_rates(self._rng(12), *self.channel_shape)
             if config.coupling_drift and config.channel_errors
             else None
         )
@@ -435,6 +438,12 @@ class SequenceSimulator:
             "accel_scale_misalignment": it.accel_scale_misalignment,
             "gyro_scale_misalignment": it.gyro_scale_misalignment,
             "gravity": np.float64(GRAVITY),
+            # (tx, rx) per minute; zeros without the drift (coupling_gain is then 1).
+            "coupling_drift_per_minute": (
+                np.zeros(self.channel_shape, np.complex128)
+                if self.coupling_drift is None
+                else self.coupling_drift
+            ),
         }
         for k, v in self.imu_noise._asdict().items():
             out[k] = np.asarray(v, np.float64)
