@@ -68,7 +68,7 @@ fuse: $(STAMP)
 evaluate: $(STAMP)
 	EGOVEL_SIM_DATA=$(SIM_DIR) $(PY) -m experiments.evaluate --checkpoint $(RUN_DIR) --out $(OUT)
 
-# The whole chain at a newcomer's size, in its own folders (about 15 min and 6 GB on 2 cores):
+# The whole chain at a newcomer's size, in its own folders (7 min and about 5 GB on 2 cores):
 # the default set at 15 % of its lengths, 1,600 + 200 training cubes in 10 s sequences, two
 # epochs of the CPU model, then outdoor0 fused and its table printed. It shows the pipeline
 # working, not the accuracy: that needs `make data` and `make train` at their defaults.

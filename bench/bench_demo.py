@@ -9,7 +9,7 @@ as `make demo` does, but with the simulated data, the run and the outputs in a f
 (`DEMO_DIR`, `DEMO_RUN`, `DEMO_OUT` on the make command line), so nothing already on disk is
 reused and the project's own `data/`, `runs/` and `results/` are untouched. Each stage is
 timed on its own; the total is their sum. A stage that fails stops the run and is recorded as
-such (no time is reported for an unfinished demo). The folder (about 6 GB) is deleted
+such (no time is reported for an unfinished demo). The folder (about 5 GB) is deleted
 afterwards unless `--keep`.
 
 It takes about as long as `make demo` (minutes), so `make bench` does not run it; the date of
