@@ -70,11 +70,12 @@ class ModelConfig:
             the ADC level or receiver gain of the board; "dataset" keeps only the dataset's
             fixed per-range scale (the training split's peak), as the paper's min-max
             normalisation does (checkpoints written before this option read as "dataset").
-        input_phase: "keep" (default, the paper's complex input) or "drop": each cell becomes
-            its (compressed) magnitude, a real value on the complex network. For the beam
-            input, whose beams already turned the array and TDM phases into magnitudes, a
-            cell's remaining phase is its scatterers' range phase, which carries no
-            ego-velocity; "drop" makes the output exactly invariant to it. An experiment.
+        input_phase: "keep" (the field's default and the paper preset's: the paper's complex
+            input) or "drop" (the CPU preset): each cell becomes its (compressed) magnitude, a
+            real value on the complex network. For the beam input, whose beams already
+            turned the array and TDM phases into magnitudes, a cell's remaining phase is its
+            scatterers' range phase, which carries no ego-velocity; "drop" makes the output
+            exactly invariant to it. Runs saved before the field existed read as "keep".
         compression_floor, compression_scale: `log_compress`'s floor (in normalised input units:
             1 is the frame's RMS under "frame", where the median cell is ~0.6; under "dataset"
             the median cell is ~0.01) and scale.
@@ -262,6 +263,9 @@ CPU = ModelConfig(
     head_channels=8,
     head_stride=(2, 4),
     dropout_rate=0.1,
+    # The beam input's cells carry their velocity information in magnitude (docs/training.md,
+    # "The cells' phase"): measured at 4 epochs, the longboard's x 2.6 -> 0.9-1.0 m/s.
+    input_phase="drop",
 )
 
 MODEL_CONFIGS: dict[str, ModelConfig] = {"paper": PAPER, "cpu": CPU}
