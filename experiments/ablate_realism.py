@@ -33,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from egovel_jax.coloradar import canonical_name
+from egovel_jax.coloradar.textio import atomic_write_text
 from egovel_jax.fusion import FuseConfig, fuse_sequence
 from egovel_jax.sim import SimConfig, simulate_sequence
 
@@ -174,9 +175,7 @@ def _finished(args: AblationArgs, meta: dict) -> dict:
 
 
 def _write_json(path: Path, report: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=1))
-    tmp.replace(path)  # atomic: a kill leaves the previous complete file
+    atomic_write_text(path, json.dumps(report, indent=1))  # a kill leaves the previous file
 
 
 def run(args: AblationArgs) -> dict:
@@ -206,7 +205,7 @@ def run(args: AblationArgs) -> dict:
     wanted = {n: {label: runs[n][label] for label, _ in variants} for n in names}
     rows = cost_table(wanted)
     _write_json(args.out / "ablation.json", {"args": meta, "runs": runs, "costs": rows})
-    (args.out / "ablation.md").write_text(_markdown(rows, args))
+    atomic_write_text(args.out / "ablation.md", _markdown(rows, args))
     return {"runs": wanted, "costs": rows}
 
 

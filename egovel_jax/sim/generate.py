@@ -184,9 +184,8 @@ class SequenceSimulator:
         self.patterns = element_patterns(calib_seed) if config.element_patterns else None
         # Coupling drift: per channel, the leakage's relative change per minute of recording
         # (the calib file holds it at the first frame).
-        self.channel_shape = receiver_model.coupling.shape[:2]  # (tx, rx)
         self.coupling_drift = (
-            coupling_drift_rates(self._rng(12), *self.channel_shape)
+            coupling_drift_rates(self._rng(12), *receiver_model.coupling.shape[:2])
             if config.coupling_drift and config.channel_errors
             else None
         )
@@ -440,7 +439,7 @@ class SequenceSimulator:
             "gravity": np.float64(GRAVITY),
             # (tx, rx) per minute; zeros without the drift (coupling_gain is then 1).
             "coupling_drift_per_minute": (
-                np.zeros(self.channel_shape, np.complex128)
+                np.zeros(self.receiver.model.coupling.shape[:2], np.complex128)
                 if self.coupling_drift is None
                 else self.coupling_drift
             ),
