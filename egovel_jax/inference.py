@@ -40,6 +40,7 @@ from .radar import CubeConfig
 
 LOSSES = ("nll", "beta_nll")
 SELECTIONS = ("loss", "mae")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +89,13 @@ class TrainConfig:
             statistics once per step, with the frame-weighted mean of the microbatches'
             statistics (docs/training.md, "Microbatches"). 1 (default): the unsplit step. Runs
             written before the option read as 1.
+        lr_schedule: "constant" (the paper's Adam step) or "cosine": the step decays from
+            `learning_rate` to `learning_rate * lr_final_fraction` over `epochs` epochs,
+            `lr_k = lr (f + (1 - f) (1 + cos(pi k / K)) / 2)`, K = epochs x steps per epoch
+            (`optax.cosine_decay_schedule`). Extending a run with `--epochs` stretches K, so
+            the step rises again from where the longer cosine stands. Runs written before the
+            option read as "constant".
+        lr_final_fraction: f above, in (0, 1].
     """
 
     batch_size: int = 128
@@ -105,6 +113,8 @@ class TrainConfig:
     beta: float = 0.5
     selection: str = "loss"
     microbatches: int = 1
+    lr_schedule: str = "constant"
+    lr_final_fraction: float = 0.05
 
     def __post_init__(self):
         if int(self.mean_warmup_epochs) < 0:
@@ -126,6 +136,14 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.microbatches must be >= 1 and divide batch_size {self.batch_size}, "
                 f"got {self.microbatches}"
+            )
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
+        if not 0.0 < self.lr_final_fraction <= 1.0:
+            raise ValueError(
+                f"TrainConfig.lr_final_fraction must be in (0, 1], got {self.lr_final_fraction}"
             )
         if self.selection not in SELECTIONS:
             raise ValueError(

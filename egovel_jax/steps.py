@@ -100,25 +100,48 @@ def augmentations(config: TrainConfig) -> tuple[str, ...]:
     return tuple(name for name, on in flags if on)
 
 
-def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+def make_optimizer(
+    config: TrainConfig, steps_per_epoch: int | None = None
+) -> optax.GradientTransformation:
     """Adam (paper), optionally after global-norm gradient clipping, with the gradient of
-    `config.microbatches` microbatches accumulated by `optax.MultiSteps`.
+    `config.microbatches` microbatches accumulated by `optax.MultiSteps`, at the step size of
+    `config.lr_schedule` (the cosine's length is `config.epochs * steps_per_epoch` steps).
 
     One object per distinct setting: the optimiser is a static argument of the jitted train
     step, hashed by identity, so building it again for the same config must not recompile.
+
+    Raises:
+        ValueError: a cosine schedule without `steps_per_epoch`.
     """
     clip = None if config.grad_clip_norm is None else float(config.grad_clip_norm)
-    return _optimizer(float(config.learning_rate), clip, int(config.microbatches))
+    decay_steps = 0
+    if config.lr_schedule == "cosine":
+        if steps_per_epoch is None or int(steps_per_epoch) < 1:
+            raise ValueError(
+                f"TrainConfig.lr_schedule 'cosine' needs steps_per_epoch >= 1 to size its "
+                f"decay, got {steps_per_epoch}"
+            )
+        decay_steps = int(config.epochs) * int(steps_per_epoch)
+    schedule = (config.lr_schedule, decay_steps, float(config.lr_final_fraction))
+    return _optimizer(float(config.learning_rate), clip, int(config.microbatches), schedule)
 
 
 @functools.cache
-def _optimizer(learning_rate: float, grad_clip_norm: float | None, microbatches: int):
-    tx = optax.adam(learning_rate)
+def _optimizer(learning_rate: float, grad_clip_norm: float | None, microbatches: int,
+               schedule: tuple[str, int, float] = ("constant", 0, 1.0)):  # fmt: skip
+    kind, decay_steps, final_fraction = schedule
+    if kind == "cosine":
+        # A schedule adds its step count to Adam's state; the constant step keeps the state
+        # the runs written before the option hold.
+        tx = optax.adam(optax.cosine_decay_schedule(learning_rate, decay_steps, final_fraction))
+    else:
+        tx = optax.adam(learning_rate)
     if grad_clip_norm is not None:
         tx = optax.chain(optax.clip_by_global_norm(grad_clip_norm), tx)
     if microbatches > 1:
         # Clipping sits inside, so it applies to the accumulated (effective-batch) gradient.
         # With one microbatch the state stays Adam's alone, as the runs before the option.
+        # The schedule counts Adam's steps, so it advances once per effective batch.
         tx = optax.MultiSteps(tx, every_k_schedule=microbatches).gradient_transformation()
     # Adam is elementwise, so it runs on all parameters raveled into one vector: the same
     # arithmetic as per leaf, but a few XLA fusions instead of several per parameter array
@@ -127,11 +150,14 @@ def _optimizer(learning_rate: float, grad_clip_norm: float | None, microbatches:
     return optax.flatten(tx)
 
 
-def train_step_args(config: TrainConfig, *, mean_warmup: bool = False) -> tuple:
+def train_step_args(
+    config: TrainConfig, *, mean_warmup: bool = False, steps_per_epoch: int | None = None
+) -> tuple:
     """`train_step`'s static arguments after the graphdef for `config`:
     (optimiser, objective, augmentations, microbatches)."""
     objective = Objective.of(config, mean_warmup=mean_warmup)
-    return make_optimizer(config), objective, augmentations(config), int(config.microbatches)
+    tx = make_optimizer(config, steps_per_epoch)
+    return tx, objective, augmentations(config), int(config.microbatches)
 
 
 # The dropout key stream; raw key data (not typed keys) are carried so that the state
@@ -139,9 +165,10 @@ def train_step_args(config: TrainConfig, *, mean_warmup: bool = False) -> tuple:
 DROPOUT_PRNG_IMPL = "threefry2x32"
 
 
-def init_train_state(graphdef: nnx.GraphDef, params, batch_stats, config: TrainConfig, seed):
+def init_train_state(graphdef: nnx.GraphDef, params, batch_stats, config: TrainConfig, seed,
+                     steps_per_epoch: int | None = None):  # fmt: skip
     del graphdef  # the state is pure arrays; kept in the signature for symmetry with the steps
-    opt_state = make_optimizer(config).init(params)
+    opt_state = make_optimizer(config, steps_per_epoch).init(params)
     rng = jax.random.key_data(jax.random.key(seed, impl=DROPOUT_PRNG_IMPL))
     return TrainState(params, batch_stats, opt_state, rng, jnp.zeros((), jnp.int32))
 

@@ -90,14 +90,15 @@ def data_parallel_check(
         cube_shape = model_config.input_shape
     model_config = model_config.with_input_shape(cube_shape)
     batch_size = run_config.train.batch_size
-    statics = train_step_args(run_config.train)
+    statics = train_step_args(run_config.train, steps_per_epoch=1)
     mesh = data_mesh(devices)
     frames = max(batch_size - 2, 1)
     source = synthetic_source(frames, cube_shape, seed=seed, split_fractions=(1.0, 0.0))
     batch = next(source.batches("train", frames, shuffle=False, seed=seed, epoch=0))
     cube, velocity, weight = shard_batch(mesh, *pad_batch(batch, batch_size)[:3])
     graphdef, params, stats = create_model(model_config, seed)
-    state = replicate(init_train_state(graphdef, params, stats, run_config.train, seed), mesh)
+    state = init_train_state(graphdef, params, stats, run_config.train, seed, steps_per_epoch=1)
+    state = replicate(state, mesh)
     losses = []
     for _ in range(steps):
         state, metrics = train_step(graphdef, *statics, state, cube, velocity, weight)
@@ -279,6 +280,7 @@ class _Run(NamedTuple):
     graphdef: nnx.GraphDef
     writer: bool  # this process writes the run's JSON, JSONL and PNG (process 0)
     progress: bool
+    steps_per_epoch: int  # sizes a cosine learning-rate schedule
 
 
 class _Progress(NamedTuple):
@@ -331,9 +333,10 @@ def train(
     run_config = resolve_config(apply_overrides(get_config(config), overrides), source, epochs)
     mesh = _training_mesh(run_config.train, devices)
     _open_run_dir(run_dir, _run_config_dict(run_config, seed, overrides), source.norm, resume)
-    graphdef, state = _initial_state(run_config, seed, mesh)
+    steps_per_epoch = math.ceil(source.num_frames("train") / run_config.train.batch_size)
+    graphdef, state = _initial_state(run_config, seed, mesh, steps_per_epoch)
     run = _Run(run_config, source, run_dir, int(seed), mesh, graphdef,
-               jax.process_index() == 0, progress)  # fmt: skip
+               jax.process_index() == 0, progress, steps_per_epoch)  # fmt: skip
     store = ckpt.RunCheckpoints(run_dir)
     try:
         state, done = _restore(store, state, resume, run_dir)
@@ -424,9 +427,12 @@ def _open_run_dir(run_dir: Path, config_dict: dict, norm: NormStats, resume: boo
         ckpt.save_run_metadata(run_dir, config_dict, norm)
 
 
-def _initial_state(run_config: RunConfig, seed: int, mesh: Mesh) -> tuple[nnx.GraphDef, Any]:
+def _initial_state(
+    run_config: RunConfig, seed: int, mesh: Mesh, steps_per_epoch: int
+) -> tuple[nnx.GraphDef, Any]:
     graphdef, params, batch_stats = create_model(run_config.model, seed)
-    state = init_train_state(graphdef, params, batch_stats, run_config.train, seed)
+    state = init_train_state(graphdef, params, batch_stats, run_config.train, seed,
+                             steps_per_epoch)  # fmt: skip
     return graphdef, replicate(state, mesh)
 
 
@@ -462,8 +468,9 @@ def train_epoch(run: _Run, state: TrainState, epoch: int) -> tuple[TrainState, f
     """One pass over the shuffled training split; returns the state and the frame-weighted
     mean training loss (raises FloatingPointError when it is not finite)."""
     tc = run.config.train
-    statics = train_step_args(tc, mean_warmup=epoch <= tc.mean_warmup_epochs)
-    steps = math.ceil(run.source.num_frames("train") / tc.batch_size)
+    statics = train_step_args(tc, mean_warmup=epoch <= tc.mean_warmup_epochs,
+                              steps_per_epoch=run.steps_per_epoch)  # fmt: skip
+    steps = run.steps_per_epoch
     bar = tqdm(total=steps, desc=f"epoch {epoch}/{tc.epochs}", disable=not run.progress,
                leave=False)  # fmt: skip
     losses, counts = [], []
