@@ -11,7 +11,7 @@ from egovel_jax import steps as S
 
 
 def _updates(config: I.TrainConfig, steps_per_epoch: int, n: int) -> np.ndarray:
-    """The first coordinate of n Adam updates under a constant gradient of ones.
+    """The first coordinate of n Adam updates under a constant gradient.
 
     With a constant gradient Adam's bias-corrected m / sqrt(v) is exactly 1, so each update
     is minus the step size of that step (to Adam's eps and its float32 bias correction,
