@@ -4,6 +4,8 @@ All sequences come from the analytic trajectory of test_ekf_trajectory.py (exact
 readings, noise drawn from the filter's own model where a test needs it).
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -655,7 +657,11 @@ def test_init_from_data_levels_and_uses_the_first_radar_velocity(x64):
     z = np.broadcast_to(z0, (tr.size, 3)).copy()
     z[0] = np.nan  # the first valid frame is used
     inputs = ekf.make_filter_inputs(t, gyro, accel, tr, z)
-    init = jax.jit(ekf.init_from_data, compiler_options=OPTS)(params, inputs)
+    # The accelerometer reads gravity alone while the gyro turns (levelling from the
+    # accelerometer is under test here; with the motion, tests/test_ekf_init.py).
+    init = jax.jit(
+        functools.partial(ekf.init_from_data, level_with_motion=False), compiler_options=OPTS
+    )(params, inputs)
     R0 = np.asarray(so3.quat_to_matrix(init.state.q_WI))
     # Gravity direction in the IMU frame matches; yaw is 0 (the x axis has no east component
     # beyond the tilt: the heading of R0's x axis projected on the ground is east).

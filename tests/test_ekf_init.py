@@ -9,6 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from egovel_jax import ekf
+from egovel_jax.ekf import init as init_mod
 from egovel_jax.ekf.imu_presets import imu_preset
 
 OPTS = ekf.CPU_COMPILER_OPTIONS
@@ -37,6 +38,9 @@ def _data(yaw_rate: float = 0.0, wobble: bool = False):
 
 
 def _init(inputs, **kw):
+    # These checks of the velocity window have an accelerometer that reads gravity alone while
+    # the gyro turns; levelling with the motion (tested below) would rightly not believe it.
+    kw.setdefault("level_with_motion", False)
     params = ekf.make_params(R_imu_radar=R_IR, p_imu_radar=P_IR)
     fn = jax.jit(functools.partial(ekf.init_from_data, **kw), compiler_options=OPTS)
     return np.asarray(fn(params, inputs).state.v_W)
@@ -100,3 +104,110 @@ def test_window_sizes_all_recover_a_consistent_velocity(x64, window):
     t, gyro, accel, tr, z = _data()
     inputs = ekf.make_filter_inputs(t, gyro, accel, tr, z)
     np.testing.assert_allclose(_init(inputs, velocity_window=window), V_W, atol=1e-9)
+
+
+# --- levelling on a moving platform (`level_with_motion`) -----------------------------------
+
+R_TILT = Rotation.from_euler("ZYX", [0.7, 0.12, -0.09]).as_matrix()  # R_WI at the start
+
+
+def _up_error(init, R_WI) -> float:
+    """rad between the levelled and the true gravity direction in the IMU frame."""
+    R0 = np.asarray(Rotation.from_quat(np.asarray(init.state.q_WI)).as_matrix())
+    a, b = R0.T @ [0.0, 0.0, 1.0], R_WI.T @ [0.0, 0.0, 1.0]
+    return float(np.arccos(np.clip(a @ b, -1.0, 1.0)))
+
+
+def _init_state(inputs, **kw):
+    params = ekf.make_params(R_imu_radar=R_IR, p_imu_radar=P_IR)
+    return jax.jit(functools.partial(ekf.init_from_data, **kw), compiler_options=OPTS)(
+        params, inputs
+    )
+
+
+def _accelerating(noise_std: float = 0.0, seed: int = 0):
+    """A tilted IMU that does not turn, on a platform accelerating at a_W (1.8 m/s^2
+    horizontally): the accelerometer reads R^T (a_W + g), the frames z = R_IR^T R^T v_W(t)."""
+    a_W = np.array([1.5, -1.0, 0.0])
+    t = np.arange(0.0, 2.5, 0.005)
+    tr = 0.1 + 0.2 * np.arange(11)
+    accel = np.broadcast_to(R_TILT.T @ (a_W + G), (t.size, 3)).copy()
+    v_W = V_W + tr[:, None] * a_W
+    z = (v_W @ R_TILT) @ R_IR  # rows: R_IR^T R^T v_W
+    z += noise_std * np.random.default_rng(seed).standard_normal(z.shape)
+    return ekf.make_filter_inputs(t, np.zeros((t.size, 3)), accel, tr, z)
+
+
+def _curving():
+    """A longboard in a curve: 5 m/s forward in the IMU frame, turning at 0.4 rad/s about the
+    vertical, so a_I = w_I x v_I = 2 m/s^2 sideways while the speed is constant."""
+    w_I = R_TILT.T @ [0.0, 0.0, 0.4]
+    v_I = R_TILT.T @ [5.0, 0.0, 0.0]
+    t = np.arange(0.0, 2.5, 0.005)
+    tr = 0.1 + 0.2 * np.arange(11)
+    gyro = np.broadcast_to(w_I, (t.size, 3)).copy()
+    accel = np.broadcast_to(np.cross(w_I, v_I) + R_TILT.T @ G, (t.size, 3)).copy()
+    z = np.broadcast_to((v_I + np.cross(w_I, P_IR)) @ R_IR, (tr.size, 3)).copy()
+    return ekf.make_filter_inputs(t, gyro, accel, tr, z)
+
+
+@pytest.mark.parametrize("make", [_accelerating, _curving], ids=["accelerating", "curving"])
+def test_levelling_takes_the_platforms_acceleration_out(x64, make):
+    inputs = make()
+    # Without the motion the accelerometer's gravity is tilted by atan(|a_h| / g) ~ 0.18 rad.
+    assert _up_error(_init_state(inputs, level_with_motion=False), R_TILT) > 0.15
+    init = _init_state(inputs)
+    assert _up_error(init, R_TILT) < 1e-4
+    # Exact frames: the tilt prior stays the given one (the fit's noise floor adds ~1e-4 rad).
+    assert np.sqrt(np.asarray(init.P)[0, 0]) == pytest.approx(0.03, abs=2e-4)
+
+
+def test_a_noisy_source_widens_the_tilt_prior_by_its_fit(x64):
+    sigma = 0.3
+    inputs = _accelerating(noise_std=sigma, seed=4)
+    init = _init_state(inputs)
+    # Reference in NumPy: the repeated-median line of the IMU-frame velocities of the frames
+    # in the first second (no turning, no lever arm: v_I = R_IR z), the MAD of its residuals,
+    # the slope shrunk by the prior, the variance over g^2 added to the tilt's.
+    tr = np.asarray(inputs.radar_timestamps)
+    use = tr <= tr[0] + 1.0
+    v_I = np.asarray(inputs.radar_velocity)[use] @ R_IR.T
+    tt = tr[use]
+    n = use.sum()
+    per_frame = [
+        np.median([(v_I[j] - v_I[i]) / (tt[j] - tt[i]) for j in range(n) if j != i], axis=0)
+        for i in range(n)
+    ]
+    slope = np.median(per_frame, axis=0)
+    line = np.median(v_I - slope * (tt - tt.mean())[:, None], axis=0)
+    mad = np.median(np.abs(v_I - line - slope * (tt - tt.mean())[:, None]), axis=0)
+    s2 = np.maximum(1.4826 * mad, init_mod.MIN_FRAME_STD) ** 2
+    var_s = s2 / np.sum((tt - tt.mean()) ** 2)
+    k = init_mod.ACCEL_PRIOR_STD**2 / (init_mod.ACCEL_PRIOR_STD**2 + var_s)
+    expected = 0.03**2 + np.mean(var_s * k) / 9.80665**2
+    np.testing.assert_allclose(np.asarray(init.P)[0, 0], expected, rtol=1e-9)
+    assert np.sqrt(expected) > 0.04  # the noise counts: more than the 0.03 rad given
+    # The levelling uses the accelerometer over the frames' span less the shrunk slope.
+    ti = np.asarray(inputs.imu_timestamps)
+    f = np.asarray(inputs.accel)[(ti >= tt[0]) & (ti <= tt[-1])].mean(axis=0)
+    up = f - slope * k
+    R0 = Rotation.from_quat(np.asarray(init.state.q_WI)).as_matrix()
+    np.testing.assert_allclose(R0.T @ [0, 0, 1], up / np.linalg.norm(up), atol=1e-9)
+
+
+def test_aliased_frames_fewer_than_half_do_not_tilt_the_levelling(x64):
+    inputs = _accelerating()
+    z = np.asarray(inputs.radar_velocity).copy()
+    z[[0, 3]] += [[2.5, -1.5, 0.8], [-3.0, 1.0, 2.0]]  # 2 of the 6 frames of the window
+    init = _init_state(inputs._replace(radar_velocity=jnp.asarray(z)))
+    assert _up_error(init, R_TILT) < 1e-3
+
+
+def test_fewer_than_three_frames_level_on_the_accelerometer_alone(x64):
+    inputs = _accelerating()
+    valid = np.zeros(inputs.radar_velocity.shape[0], bool)
+    valid[[0, 1]] = True
+    inputs = inputs._replace(radar_valid=jnp.asarray(valid))
+    a, b = _init_state(inputs), _init_state(inputs, level_with_motion=False)
+    np.testing.assert_allclose(np.asarray(a.state.q_WI), np.asarray(b.state.q_WI), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(a.P), np.asarray(b.P), atol=1e-15)

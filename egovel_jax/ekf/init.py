@@ -18,6 +18,15 @@ from egovel_jax.ekf.robust import SourceState, initial_source_state
 
 __all__ = ["initial_covariance", "init_from_groundtruth", "init_from_data", "source_from_data"]
 
+#: m/s^2, the standard deviation of a walking or riding platform's acceleration: the prior that
+#: shrinks the slope of the first frames' velocities (`_platform_acceleration`).
+ACCEL_PRIOR_STD = 2.0
+#: m/s, the least per-frame noise the levelling assumes (the fit of a few frames can be exact).
+MIN_FRAME_STD = 0.02
+#: The most frames of the velocity window the levelling fits (static shapes).
+LEVEL_FRAMES = 32
+_G0 = 9.80665
+
 
 def initial_covariance(
     tilt_std, yaw_std, velocity_std, gyro_bias_std, accel_bias_std, dtype=None
@@ -101,6 +110,7 @@ def init_from_data(
     static_duration: float = 0.5,
     velocity_window: float = 1.0,
     rotate_with_gyro: bool = False,
+    level_with_motion: bool = True,
     tilt_std: float = 0.03,
     yaw_std: float = 1e-3,
     velocity_std: float = 0.5,
@@ -110,9 +120,16 @@ def init_from_data(
     """Initial state from the data alone (no ground truth). Pure JAX (jit-able; static shapes).
 
     - Attitude: roll and pitch from the mean accelerometer reading over the first
-      `static_duration` seconds (assumes little acceleration there; g_W must point along +z),
-      yaw 0. Yaw is unobservable from radar-frame velocity, so this choice fixes the world
-      frame's heading; `yaw_std` is therefore small by default.
+      `static_duration` seconds (g_W must point along +z), yaw 0. Yaw is unobservable from
+      radar-frame velocity, so this choice fixes the world frame's heading; `yaw_std` is
+      therefore small by default. The accelerometer reads f_I = a_I + R_WI^T g_W, so a platform
+      that is already moving tilts the levelled gravity by atan(|a_h| / g): a longboard in a
+      curve at 5 m/s and 0.4 rad/s, 11 deg. With `level_with_motion` (default) the platform's
+      acceleration in the IMU frame, a_I = dv_I/dt + w_I x v_I (the body-frame derivative plus
+      the transport term), is estimated from the radar frames of the velocity window, and the
+      accelerometer's mean over the same span less it is levelled (`_platform_acceleration`);
+      the tilt variance of P0 grows by that estimate's variance over g^2. With fewer than 3
+      valid frames the first `static_duration` seconds are levelled as they are.
     - Velocity: the component-wise median of the valid radar measurements in the first
       `velocity_window` seconds after the first valid frame (one outlying frame among the
       ~5 of a second at 5 Hz does not move it; `velocity_window=0` uses the first valid frame
@@ -136,23 +153,28 @@ def init_from_data(
     use = use.at[0].set(True)
     weight = use.astype(dtype)
     f_mean = jnp.sum(inputs.accel * weight[:, None], axis=0) / jnp.sum(weight)
+    tilt_var = jnp.asarray(tilt_std, dtype) ** 2
+    if level_with_motion and inputs.radar_velocity.shape[0] > 0:
+        # The specific force over the frames' span, less the platform's acceleration there.
+        a_I, t_a, t_b, a_var, enough = _platform_acceleration(params, inputs, velocity_window)
+        t_imu = inputs.imu_timestamps
+        span = inputs.imu_valid & (t_imu >= t_a) & (t_imu <= t_b)
+        w_span = span.astype(dtype)
+        f_span = jnp.sum(inputs.accel * w_span[:, None], axis=0) / jnp.maximum(jnp.sum(w_span), 1.0)
+        enough = enough & (jnp.sum(w_span) > 0)
+        f_mean = jnp.where(enough, f_span - a_I, f_mean)
+        tilt_var = tilt_var + jnp.where(enough, a_var, 0.0) / _G0**2
     q_WI = _roll_pitch_quat(f_mean)
 
     v_W = jnp.zeros((3,), dtype=dtype)
     n = inputs.radar_velocity.shape[0]
     if n > 0:  # static shape: no frames, no velocity
-        sched = inputs.schedule
-        z = inputs.radar_velocity
-        ok = inputs.radar_valid & jnp.all(jnp.isfinite(z), axis=-1)
+        v_I, ok, _ = _imu_frame_velocities(params, inputs)
         j = jnp.argmax(ok)  # the first valid frame (0 when there is none: masked below)
         t = inputs.radar_timestamps
         in_window = ok & (t <= t[j] + velocity_window)
-        w = sched.radar_imu_weight[:, None]
-        i = sched.radar_imu_index
-        gyro = (1.0 - w) * inputs.gyro[i] + w * inputs.gyro[i + 1]  # (N, 3) at the frames
-        z = jnp.where(ok[:, None], z, jnp.zeros_like(z))
-        lever = jnp.cross(gyro, jnp.broadcast_to(params.p_imu_radar, gyro.shape))
-        v_I = jnp.einsum("ij,nj->ni", params.R_imu_radar, z) - lever
+        w = inputs.schedule.radar_imu_weight[:, None]
+        i = inputs.schedule.radar_imu_index
         q = jnp.broadcast_to(q_WI, (n, 4))
         if rotate_with_gyro:
             dt = jnp.diff(inputs.imu_timestamps)[:, None]
@@ -165,8 +187,82 @@ def init_from_data(
         v_W = jnp.where(jnp.any(ok), v_med, v_W)
     zeros = jnp.zeros((3,), dtype=dtype)
     state = NavState(q_WI=q_WI, v_W=v_W, p_W=zeros, b_g=zeros, b_a=zeros)
-    P0 = initial_covariance(tilt_std, yaw_std, velocity_std, gyro_bias_std, accel_bias_std, dtype)
+    P0 = initial_covariance(
+        jnp.sqrt(tilt_var), yaw_std, velocity_std, gyro_bias_std, accel_bias_std, dtype
+    )
     return FilterInit(state=state, P=P0)
+
+
+def _imu_frame_velocities(params: FilterParams, inputs: FilterInputs):
+    """Each radar frame's velocity of the IMU in the IMU frame, v_I = R_IR z - w_I x p_IR
+    (w_I the gyro interpolated at the frame), the frames that are valid and finite, and w_I."""
+    z = inputs.radar_velocity
+    ok = inputs.radar_valid & jnp.all(jnp.isfinite(z), axis=-1)
+    w = inputs.schedule.radar_imu_weight[:, None]
+    i = inputs.schedule.radar_imu_index
+    gyro = (1.0 - w) * inputs.gyro[i] + w * inputs.gyro[i + 1]  # (N, 3) at the frames
+    z = jnp.where(ok[:, None], z, jnp.zeros_like(z))
+    lever = jnp.cross(gyro, jnp.broadcast_to(params.p_imu_radar, gyro.shape))
+    return jnp.einsum("ij,nj->ni", params.R_imu_radar, z) - lever, ok, gyro
+
+
+def _platform_acceleration(params, inputs: FilterInputs, window: float):
+    """The platform's mean acceleration in the IMU frame over the first frames, the span it is
+    the mean over, and its variance: `(a_I (3,), t_a, t_b, var (m^2/s^4, the mean over the
+    axes), enough)`.
+
+    The frames are the valid ones in the first `window` seconds after the first valid one (at
+    most `LEVEL_FRAMES`), [t_a, t_b] their span. Over it, the mean of a_I = dv_I/dt + w_I x v_I
+    is the mean slope of the frames' IMU-frame velocities plus the mean transport term. The
+    slope is Siegel's repeated median of the slopes between pairs of frames (aliased frames do
+    not move it while they are fewer than half), the transport term the median over the frames
+    of w_k x v_k. Their noise
+    comes from the frames' own scatter about the line, sigma = max(1.4826 MAD, MIN_FRAME_STD)
+    per axis (a claimed covariance may be overconfident): var(s) = sigma^2 / S_tt and
+    var(w x v) = |w|^2 sigma^2 / n. The slope is shrunk towards 0 by the prior
+    N(0, ACCEL_PRIOR_STD^2), since a noisy source's slope says little:
+    s' = s k, var(s') = var(s) k, k = p^2 / (p^2 + var(s)). `enough`: at least 3 frames.
+    """
+    dtype = inputs.gyro.dtype
+    v_I, ok, gyro = _imu_frame_velocities(params, inputs)
+    t = inputs.radar_timestamps
+    j = jnp.argmax(ok)
+    use = ok & (t <= t[j] + window)
+    # The first LEVEL_FRAMES frames from j (static shapes; padding rows are unused).
+    k = LEVEL_FRAMES
+    pad = lambda x: jnp.concatenate([x, jnp.zeros((k,) + x.shape[1:], x.dtype)])  # noqa: E731
+    take = lambda x: jax.lax.dynamic_slice_in_dim(pad(x), j, k)  # noqa: E731
+    v, tt, g, m = take(v_I), take(t), take(gyro), take(use)
+    n = jnp.sum(m.astype(dtype))
+    # Siegel's repeated median: per frame the median of its slopes to the others, then the
+    # median of those (it holds while fewer than half the frames are off).
+    pair = m[:, None] & m[None, :] & (tt[None, :] != tt[:, None])
+    dt_pair = jnp.where(pair, tt[None, :] - tt[:, None], 1.0)
+    slopes = jnp.where(pair[..., None], (v[None, :, :] - v[:, None, :]) / dt_pair[..., None],
+                       jnp.nan)  # fmt: skip
+    per_frame = jnp.nanmedian(slopes, axis=1)  # (k, 3)
+    slope = jnp.nanmedian(jnp.where(m[:, None], per_frame, jnp.nan), axis=0)
+    slope = jnp.where(jnp.isfinite(slope), slope, 0.0)
+    t_mean = jnp.sum(jnp.where(m, tt, 0.0)) / jnp.maximum(n, 1.0)
+    v_line = jnp.nanmedian(
+        jnp.where(m[:, None], v - slope[None, :] * (tt - t_mean)[:, None], jnp.nan), axis=0
+    )
+    resid = v - v_line[None, :] - slope[None, :] * (tt - t_mean)[:, None]
+    mad = jnp.nanmedian(jnp.where(m[:, None], jnp.abs(resid), jnp.nan), axis=0)
+    sigma2 = jnp.maximum(jnp.where(jnp.isfinite(mad), 1.4826 * mad, 0.0), MIN_FRAME_STD) ** 2
+    s_tt = jnp.sum(jnp.where(m, (tt - t_mean) ** 2, 0.0))
+    var_slope = sigma2 / jnp.where(s_tt > 0, s_tt, 1.0)
+    transport = jnp.nanmedian(jnp.where(m[:, None], jnp.cross(g, v), jnp.nan), axis=0)
+    transport = jnp.where(jnp.isfinite(transport), transport, 0.0)
+    w2 = jnp.nanmedian(jnp.where(m, jnp.sum(g * g, axis=-1), jnp.nan))
+    prior = ACCEL_PRIOR_STD**2
+    shrink = prior / (prior + var_slope)
+    a_I = slope * shrink + transport
+    a_var = jnp.mean(var_slope * shrink + jnp.where(jnp.isfinite(w2), w2, 0.0) * sigma2 / n)
+    t_a = jnp.min(jnp.where(m, tt, jnp.inf))
+    t_b = jnp.max(jnp.where(m, tt, -jnp.inf))
+    enough = (n >= 3.0) & (s_tt > 0)
+    return a_I.astype(dtype), t_a, t_b, a_var.astype(dtype), enough
 
 
 def source_from_data(
