@@ -40,6 +40,7 @@ from .ekf import FilterParams
 from .ekf.imu_presets import (
     MIN_SAMPLES_FOR_FLOOR,
     ImuNoisePreset,
+    bias_scale_from_floor,
     imu_preset,
     white_noise_from_data,
 )
@@ -207,7 +208,9 @@ class FilterProblem(NamedTuple):
 
 def imu_noise_model(seq: coloradar.Sequence, cfg: FuseConfig) -> ImuNoisePreset:
     """The filter's IMU noise model for `seq`: the preset, with its white densities raised to
-    the stream's own floor when `cfg.imu_noise == "data"` (`white_noise_from_data`)."""
+    the stream's own floor when `cfg.imu_noise == "data"` (`white_noise_from_data`), and its
+    biases scaled by how much noisier than the preset the quietest gyro axis is
+    (`bias_scale_from_floor`: a unit of a lower grade than the preset)."""
     preset = imu_preset(cfg.imu)
     if cfg.imu_noise == "preset":
         return preset
@@ -219,7 +222,9 @@ def imu_noise_model(seq: coloradar.Sequence, cfg: FuseConfig) -> ImuNoisePreset:
             seq.name, imu.timestamps.size, MIN_SAMPLES_FOR_FLOOR, preset.name,
         )  # fmt: skip
         return preset
-    return preset.with_floor(*white_noise_from_data(imu.timestamps, imu.gyro, imu.accel))
+    gyro_floor, accel_floor = white_noise_from_data(imu.timestamps, imu.gyro, imu.accel)
+    scale = bias_scale_from_floor(preset, gyro_floor)
+    return preset.with_floor(gyro_floor, accel_floor).with_bias_scale(scale)
 
 
 def _imu_noise_report(seq: coloradar.Sequence, cfg: FuseConfig) -> dict:
@@ -232,6 +237,8 @@ def _imu_noise_report(seq: coloradar.Sequence, cfg: FuseConfig) -> dict:
         "accel_noise_density": vec(used.accel_noise_density),
         "preset_gyro_noise_density": float(preset.gyro_noise_density),
         "preset_accel_noise_density": float(preset.accel_noise_density),
+        # the factor on the preset's turn-on biases and bias random walks (1: the preset's)
+        "bias_scale": float(used.gyro_bias_std / preset.gyro_bias_std),
     }
 
 
@@ -310,7 +317,7 @@ def filter_problem(
         params = params._replace(health_warmup=params.health_warmup * 0.0)
     if cfg.init == "groundtruth":
         q, v, p = _imu_truth_at(seq, t0)
-        init = ekf.init_from_groundtruth(q, v, p, **imu_preset(cfg.imu).init_kwargs())
+        init = ekf.init_from_groundtruth(q, v, p, **imu_noise_model(seq, cfg).init_kwargs())
     else:
         # Levelling on a moving platform: walking and riding accelerations in the first
         # half second tilt the accelerometer's gravity by up to ~0.1 rad, so P0 says so (a P0
@@ -319,7 +326,7 @@ def filter_problem(
             params._replace(network_cov_weight=params.network_cov_weight * 0.0),
             inputs,
             tilt_std=DATA_INIT_TILT_STD,
-            **imu_preset(cfg.imu).init_kwargs(),
+            **imu_noise_model(seq, cfg).init_kwargs(),
         )
     return FilterProblem(inputs, init, params, ok, t0)
 

@@ -9,11 +9,13 @@ import pytest
 from fusion_cases import _assert_never_hurts, _imu_case, _source
 
 from egovel_jax.ekf.imu_presets import (
+    MAX_BIAS_SCALE,
     MIN_SAMPLES_FOR_FLOOR,
+    bias_scale_from_floor,
     imu_preset,
     white_noise_from_data,
 )
-from egovel_jax.fusion import FuseConfig, imu_noise_model, run_methods, summarise
+from egovel_jax.fusion import FuseConfig, filter_problem, imu_noise_model, run_methods, summarise
 from egovel_jax.sim import SimConfig
 
 FS = 200.0
@@ -103,9 +105,10 @@ def test_fusion_uses_the_streams_floor(longboard):
 
 def test_on_a_vibrating_deck_the_floor_keeps_fusion_consistent_and_never_worse(longboard):
     """With the datasheet density the filter is overconfident on the deck: an honest source's
-    fused velocity has NEES 4.7 (3 is consistent) and an overconfident source (sigma 0.15
-    claimed as 0.02) is fused 0.18 m/s off in x, worse than the source itself (0.12). With
-    the stream's floor: NEES 2.8, and fusion within the bound (measured 0.055)."""
+    fused velocity has NEES 4.5 (3 is consistent). With the stream's floor: NEES 2.8, and an
+    overconfident source (sigma 0.15 claimed as 0.02; 0.12 m/s off in x) fused within the
+    bound (measured 0.052). Before the start levelled on the motion (`ekf.init_from_data`),
+    the preset alone fused that source 0.18 m/s off, worse than the source; now 0.049."""
     seq, truth = longboard
     rng = np.random.default_rng(len("honest"))
     honest = _source("honest", truth, rng)
@@ -119,5 +122,45 @@ def test_on_a_vibrating_deck_the_floor_keeps_fusion_consistent_and_never_worse(l
     assert 2.0 < nees["data"] < 4.0 < nees["preset"], nees
     pairs = (("cvrdcnet_ekf_vm_sigma", "cvrdcnet"),)
     _assert_never_hurts(summaries["data"], pairs, "longboard/overconfident/data")
-    with pytest.raises(AssertionError):  # the preset alone does not (the test can fail)
-        _assert_never_hurts(summaries["preset"], pairs, "longboard/overconfident/preset")
+
+
+def test_a_unit_noisier_than_its_preset_gets_the_biases_of_its_grade():
+    """A stream 3.5x noisier than the tactical preset in every gyro axis (a consumer unit) has
+    the preset's biases scaled by 3.5 (to MAD's spread); vibration on two axes alone (a deck,
+    the quietest axis at the preset) scales nothing; the scale stops at MAX_BIAS_SCALE."""
+    preset = imu_preset("3dm-gx5-25")
+    rng = np.random.default_rng(5)
+    noisy = 3.5 * preset.gyro_noise_density * np.ones(3)
+    g, _ = white_noise_from_data(*_stream(rng, 20_000, noisy, [1e-2] * 3, motion=False))
+    assert bias_scale_from_floor(preset, g) == pytest.approx(3.5, rel=0.04)
+    deck = preset.gyro_noise_density * np.array([5.0, 4.0, 0.8])
+    g, _ = white_noise_from_data(*_stream(rng, 20_000, deck, [1e-2] * 3, motion=False))
+    assert bias_scale_from_floor(preset, g) == 1.0
+    assert bias_scale_from_floor(preset, [1.0, 1.0, 1.0]) == MAX_BIAS_SCALE
+    scaled = preset.with_bias_scale(3.5)
+    for f in ("gyro_bias_std", "accel_bias_std", "gyro_bias_random_walk", "accel_bias_random_walk"):
+        assert getattr(scaled, f) == pytest.approx(3.5 * getattr(preset, f), rel=1e-12)
+    assert scaled.gyro_noise_density == preset.gyro_noise_density
+
+
+def test_fusion_starts_with_the_scaled_biases(longboard):
+    """The deck's quietest gyro axis (z) is above the preset: fuse's model and its start's P0
+    carry the same scale, and `imu_noise="preset"` leaves the datasheet's."""
+    seq, _ = longboard
+    measured = white_noise_from_data(seq.imu.timestamps, seq.imu.gyro, seq.imu.accel)
+    preset = imu_preset("3dm-gx5-25")
+    scale = bias_scale_from_floor(preset, measured[0])
+    assert scale > 1.0
+    data = imu_noise_model(seq, FuseConfig(imu_noise="data"))
+    assert data.gyro_bias_std == pytest.approx(scale * preset.gyro_bias_std, rel=1e-12)
+    assert data.accel_bias_random_walk == pytest.approx(
+        scale * preset.accel_bias_random_walk, rel=1e-12
+    )
+    assert imu_noise_model(seq, FuseConfig(imu_noise="preset")).gyro_bias_std == (
+        preset.gyro_bias_std
+    )
+    n = seq.radar_timestamps.size
+    problem = filter_problem(seq, np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)), FuseConfig())
+    P0 = np.diag(np.asarray(problem.init.P))
+    np.testing.assert_allclose(P0[6:9], data.gyro_bias_std**2, rtol=1e-5)
+    np.testing.assert_allclose(P0[9:12], data.accel_bias_std**2, rtol=1e-5)

@@ -47,7 +47,9 @@ __all__ = [
     "micro_g",
     "milli_g",
     "white_noise_from_data",
+    "bias_scale_from_floor",
     "MIN_SAMPLES_FOR_FLOOR",
+    "MAX_BIAS_SCALE",
 ]
 
 #: Standard gravity (m/s^2), the g of datasheets' ug and mg.
@@ -133,6 +135,17 @@ class ImuNoisePreset(NamedTuple):
         return self._replace(
             gyro_noise_density=np.maximum(self.gyro_noise_density, np.asarray(gyro_density)),
             accel_noise_density=np.maximum(self.accel_noise_density, np.asarray(accel_density)),
+        )
+
+    def with_bias_scale(self, factor: float) -> ImuNoisePreset:
+        """The preset with its turn-on bias stds and bias random walks multiplied by `factor`
+        (`bias_scale_from_floor`)."""
+        f = float(factor)
+        return self._replace(
+            gyro_bias_std=self.gyro_bias_std * f,
+            accel_bias_std=self.accel_bias_std * f,
+            gyro_bias_random_walk=self.gyro_bias_random_walk * f,
+            accel_bias_random_walk=self.accel_bias_random_walk * f,
         )
 
     def init_kwargs(self) -> dict[str, float]:
@@ -260,3 +273,29 @@ def white_noise_from_data(timestamps, gyro, accel) -> tuple[np.ndarray, np.ndarr
         return 1.4826 * mad * np.sqrt(dt / 6.0)
 
     return density(gyro), density(accel)
+
+
+#: The largest factor `bias_scale_from_floor` puts on a preset's biases (a consumer MEMS part's
+#: turn-on bias and instability are 4-10x a tactical unit's).
+MAX_BIAS_SCALE = 10.0
+
+
+def bias_scale_from_floor(preset: ImuNoisePreset, gyro_floor) -> float:
+    """How much worse than `preset` the IMU that wrote a stream is, from its gyro's white floor:
+    clip(min_i(s_i) / preset.gyro_noise_density, 1, MAX_BIAS_SCALE).
+
+    A unit of a lower grade than the preset is noisier in every axis, and its biases are worse
+    by about as much: across the presets here the gyro density grows 5.6x from the tactical to
+    the consumer class, the turn-on biases 4-5x and the instabilities 5-10x. A filter that
+    keeps the preset's tight biases on such a unit trusts its dead reckoning too much and fuses
+    a good source worse than the source alone. The quietest gyro axis is taken because
+    vibration is not isotropic: the simulated longboard deck lifts the tactical unit's gyro
+    floor 4-5x in x and y but 1.45x in z, while a consumer unit shows 3.5x in every axis. The
+    accelerometer is not used: a deck's vibration lifts it 30-70x.
+
+    Args:
+        preset: the datasheet preset.
+        gyro_floor: (3,) rad/s/sqrt(Hz), `white_noise_from_data`'s gyro densities.
+    """
+    ratio = float(np.min(np.asarray(gyro_floor, np.float64))) / float(preset.gyro_noise_density)
+    return float(np.clip(ratio, 1.0, MAX_BIAS_SCALE))
