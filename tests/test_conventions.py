@@ -251,8 +251,25 @@ def test_doppler_sign_mirrors_the_doppler_axis(frames):
     v_ref = _lsq(calib, adc["default"])
     v_got = _lsq(_with(calib, FLIPS["doppler"]), adc["doppler"])
     v_wrong = _lsq(calib, adc["doppler"])
-    assert abs(v_got[0] - v_ref[0]) < 0.06 and abs(v_wrong[0] + v_ref[0]) < 0.1  # v_x 1.7 m/s
+    assert abs(v_got[0] - v_ref[0]) < 0.02 and abs(v_wrong[0] + v_ref[0]) < 0.1  # v_x 1.6 m/s
     np.testing.assert_allclose(v_got, v_ref, atol=0.1)  # one frame, multi-scatterer cells
+    # Cell by cell, the radial velocities agree in scale: the flipped board's slow-time carrier
+    # is f0 - S N / (2 fs) (`Waveform.doppler_frequency_for`); read with the default board's
+    # f0 + S N / (2 fs) they come out 3.3 % low (measured ratio 0.999 with, 0.967 without).
+    a = make_detector(calib)(adc["default"][0])
+    b = make_detector(_with(calib, FLIPS["doppler"]))(adc["doppler"][0])
+
+    def cells(pc):
+        keys = zip(np.asarray(pc.range_bin), np.asarray(pc.doppler_bin), np.asarray(pc.valid))
+        v = np.asarray(pc.radial_velocity)
+        return {(int(r), int(d)): v[i] for i, (r, d, ok) in enumerate(keys) if ok}
+
+    ca, cb = cells(a), cells(b)
+    common = sorted(set(ca) & set(cb))
+    va, vb = np.array([ca[k] for k in common]), np.array([cb[k] for k in common])
+    fast = np.abs(va) > 0.3
+    assert fast.sum() >= 10
+    assert np.median(vb[fast] / va[fast]) == pytest.approx(1.0, abs=0.01)
 
 
 def _rd(detector, adc):

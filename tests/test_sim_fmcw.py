@@ -286,3 +286,32 @@ def test_thermal_noise_level_and_quantisation():
     assert abs(np.corrcoef(g[:200_000], g[200_000:])[0, 1]) < 0.01  # I and Q uncorrelated
     with pytest.raises(ValueError, match="needs a random generator"):
         Receiver(RECEIVER_MODEL)(zero, None)
+
+
+@pytest.mark.parametrize("doppler_sign", [1, -1])
+def test_range_peak_phase_advances_with_the_carrier_of_the_doppler_sign(doppler_sign):
+    """docs/design.md §3's formula with s_d on its 2 pi f0 tau term: a range peak's phase
+    advances from loop to loop *and* from TX slot to TX slot with s_d f0 + S N / (2 fs)
+    (`Waveform.doppler_frequency_for`: 78.26 GHz, or 75.74 GHz at s_d = -1), measured here
+    from the synthesized samples of one target on a range-bin centre."""
+    from egovel_jax.coloradar.types import RadarConventions
+
+    r0 = 40 * WF.range_resolution  # on a bin centre: the range FFT adds no off-bin phase
+    v = 0.8  # m/s receding
+    path_length = (2 * (r0 + v * GEOM.slot_offsets))[None, :]
+    u = np.array([[1.0, 0.0, 0.0]])
+    conv = RadarConventions(doppler_sign=doppler_sign)
+    x = synthesize(GEOM, path_length, np.array([50.0 + 0j]), u, u, conventions=conv)
+    peak = np.fft.fft(x, axis=-1)[..., 40]  # (M, Q, L)
+    f_d = WF.start_frequency + doppler_sign * WF.frequency_slope * N / (2 * WF.adc_sample_frequency)
+    assert WF.doppler_frequency_for(doppler_sign) == pytest.approx(f_d, rel=1e-15)
+    expected_loop = doppler_sign * 2 * np.pi * f_d * 2 * v * WF.loop_period / C
+    loop_step = np.angle(peak[0, 0, 1:] * np.conj(peak[0, 0, :-1]))
+    np.testing.assert_allclose(loop_step, expected_loop, atol=2e-3)
+    expected_slot = doppler_sign * 2 * np.pi * f_d * 2 * v * WF.chirp_period / C
+    slot_step = np.angle(peak[1:, 0, 0] * np.conj(peak[:-1, 0, 0]))  # boresight: no array phase
+    np.testing.assert_allclose(slot_step, expected_slot, atol=2e-3)
+    assert abs(expected_loop) > 20 * 2e-3  # the carriers differ by 3.3 %: the test tells them apart
+    assert WF.doppler_wavelength_for(-1) / WF.doppler_wavelength == pytest.approx(
+        WF.doppler_frequency / WF.doppler_frequency_for(-1), rel=1e-15
+    )

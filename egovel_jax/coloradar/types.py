@@ -55,13 +55,31 @@ class Waveform:
         sample; on the board sampling starts `adc_start_time` into the ramp, which would add
         S * adc_start_time (0.3 %); that term is left out to match the signal convention.
         """
-        return self.start_frequency + self.frequency_slope * (
+        return self.doppler_frequency_for(1)
+
+    def doppler_frequency_for(self, doppler_sign: int = 1) -> float:
+        """The slow-time carrier of a board with Doppler sign s_d (`RadarConventions`), Hz:
+        `f0 + s_d S N / (2 fs)`.
+
+        s_d signs the `2 pi f0 tau` term of the signal (docs/design.md §3) and not the beat
+        tone, whose centre-sample part `2 pi S tau N / (2 fs)` also advances from chirp to chirp.
+        A range peak's phase then advances with `2 pi tau (s_d f0 + S N / (2 fs))
+        = s_d 2 pi tau (f0 + s_d S N / (2 fs))`: its sign is s_d and its carrier 75.74 GHz for
+        the cascade at s_d = -1 (with 78.26 GHz every velocity of such a board reads 3.3 % low).
+        """
+        if doppler_sign not in (1, -1):
+            raise ValueError(f"doppler_sign: expected +1 or -1, found {doppler_sign!r}")
+        return self.start_frequency + doppler_sign * self.frequency_slope * (
             0.5 * self.num_adc_samples_per_chirp / self.adc_sample_frequency
         )
 
     @property
     def doppler_wavelength(self) -> float:
         return SPEED_OF_LIGHT / self.doppler_frequency
+
+    def doppler_wavelength_for(self, doppler_sign: int = 1) -> float:
+        """c / `doppler_frequency_for(doppler_sign)` (m)."""
+        return SPEED_OF_LIGHT / self.doppler_frequency_for(doppler_sign)
 
     @property
     def range_resolution(self) -> float:

@@ -91,11 +91,15 @@ def range_axis(waveform: Waveform, num_bins: int | None = None) -> np.ndarray:
 
 
 def velocity_axis(
-    waveform: Waveform, doppler_bins: int | None = None, fftshift: bool = True
+    waveform: Waveform,
+    doppler_bins: int | None = None,
+    fftshift: bool = True,
+    doppler_sign: int = 1,
 ) -> np.ndarray:
     """Radial velocity (m/s) of each Doppler bin; receding (range growing) is positive.
 
-    `v_k = f_k * lambda_D / (2 T_loop)` (lambda_D: `Waveform.doppler_wavelength`), with f_k =
+    `v_k = f_k * lambda_D / (2 T_loop)` (lambda_D: `Waveform.doppler_wavelength_for` the board's
+    `doppler_sign`; the axis of a doppler_sign -1 board read mirrored), with f_k =
     `numpy.fft.fftfreq(L)` in cycles per loop
     (fftshifted when `fftshift`), L = doppler_bins (default: the loops per frame). Under the
     signal convention of docs/design.md §3 and a forward FFT, positive f_k is a receding target;
@@ -108,7 +112,7 @@ def velocity_axis(
     f = np.fft.fftfreq(n)
     if fftshift:
         f = np.fft.fftshift(f)
-    return f * waveform.doppler_wavelength / (2.0 * waveform.loop_period)
+    return f * waveform.doppler_wavelength_for(doppler_sign) / (2.0 * waveform.loop_period)
 
 
 def angle_axis(num_bins: int, fftshift: bool = True) -> np.ndarray:
@@ -133,8 +137,10 @@ def angle_axis(num_bins: int, fftshift: bool = True) -> np.ndarray:
     return np.fft.fftshift(f) if fftshift else f
 
 
-def tdm_doppler_phase(waveform: Waveform, radial_velocity) -> np.ndarray:
-    """Phase (rad) a target of radial velocity v adds to TX slot m: `4 pi v m Tc / lambda_D`.
+def tdm_doppler_phase(waveform: Waveform, radial_velocity, doppler_sign: int = 1) -> np.ndarray:
+    """Phase (rad) a target of radial velocity v adds to TX slot m: `4 pi v m Tc / lambda_D`
+    (lambda_D of `Waveform.doppler_wavelength_for(doppler_sign)`; the phase's own sign is the
+    caller's, as the board measures it with s_d).
 
     TX m fires m * Tc after TX 0 within a loop (docs/design.md §3), and the range grows by v m Tc
     in that time. Multiply channel (m, rx) by `exp(-1j * phase[..., m])` to compensate before a
@@ -149,4 +155,5 @@ def tdm_doppler_phase(waveform: Waveform, radial_velocity) -> np.ndarray:
     """
     v = np.asarray(radial_velocity, dtype=np.float64)
     m = np.arange(waveform.num_tx, dtype=np.float64)
-    return 4.0 * np.pi * v[..., None] * m * waveform.chirp_period / waveform.doppler_wavelength
+    lam = waveform.doppler_wavelength_for(doppler_sign)
+    return 4.0 * np.pi * v[..., None] * m * waveform.chirp_period / lam

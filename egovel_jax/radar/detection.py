@@ -58,7 +58,9 @@ cell the point cloud is then the one of the same scene recorded with the default
 
 Doppler wavelength: the slow-time phase of a range-FFT peak advances with the frequency at the
 centre of the sampled sweep (`Waveform.doppler_frequency`, 78.26 GHz for the cascade), not with
-f0, so radial velocity, its fold period and the TDM phase use `Waveform.doppler_wavelength`.
+f0, so radial velocity, its fold period and the TDM phase use `Waveform.doppler_wavelength`; on
+a doppler_sign -1 board the beat tone's share enters with the other sign,
+`Waveform.doppler_frequency_for(-1)` = 75.74 GHz.
 
 Output convention: positions in metres in the sensor frame (x boresight, y left, z up); radial
 velocity in m/s, receding positive: `v_r = u . v_target_relative`, so for a static world seen
@@ -344,7 +346,10 @@ def prepare_detection(calib: Calib, config: DetectionConfig = DetectionConfig())
     conv = calib.conventions
     s_az, s_el, s_d = conv.array_phase_sign, conv.array_phase_sign_elevation, conv.doppler_sign
     lam = wf.wavelength  # array phase: docs/design.md §3 steers with c / f0
-    lam_doppler = wf.doppler_wavelength  # slow-time phase (module docstring)
+    lam_doppler = wf.doppler_wavelength_for(s_d)  # slow-time phase (module docstring)
+    # radial velocity per unit of f_D-scaled quantity: a doppler_sign -1 board's carrier is
+    # f0 - S N / (2 fs), so its bins, fold period and resolution are that much wider
+    v_scale = lam_doppler / wf.doppler_wavelength
     d = ant.element_spacing
     positions = virtual_array_positions(ant)
     az_idx = azimuth_row_indices(ant, 0)
@@ -372,9 +377,9 @@ def prepare_detection(calib: Calib, config: DetectionConfig = DetectionConfig())
         cube=cube,
         threshold_scale=f32(alpha),
         noise_scale=f32(noise_scale),
-        doppler_velocity=f32(velocity_axis(wf, num_doppler, config.cube.doppler_fftshift)),
-        velocity_resolution=f32(wf.velocity_resolution),
-        velocity_period=f32(2.0 * wf.max_unambiguous_velocity),
+        doppler_velocity=f32(velocity_axis(wf, num_doppler, config.cube.doppler_fftshift, s_d)),
+        velocity_resolution=f32(wf.velocity_resolution * v_scale),
+        velocity_period=f32(2.0 * wf.max_unambiguous_velocity * v_scale),
         tdm_phase_rate=f32(s_d * 4.0 * np.pi * wf.chirp_period / lam_doppler),
         channel_slot=f32(slot),
         azimuth_channels=jnp.asarray(az_idx, jnp.int32),

@@ -35,10 +35,11 @@ residual is zero-mean over the chirp and at most 2 pi S |dL| N / (2 c fs): over 
 chirp (about 2 % of the signal, rms, for a target at 6 m/s; nothing for static ones).
 
 Board conventions (`RadarConventions`, docs/conventions.md): with signs s_az, s_el, s_d the TX
-and RX array phases become `(2 pi / lambda)(s_az u_y y + s_el u_z z)` and the whole slow-time
-phase of a range peak (the Doppler phase 2 pi f0 L / c and the slot offset's centre-sample term
-above, i.e. 2 pi L / lambda_D) is multiplied by s_d, across loops and TX slots alike; the
-fast-time beat tone keeps its sign. The I/Q order is applied when the int16 pairs are written
+and RX array phases become `(2 pi / lambda)(s_az u_y y + s_el u_z z)` and the Doppler phase
+2 pi f0 L / c is multiplied by s_d, across loops and TX slots alike, as in docs/design.md §3's
+formula; the fast-time beat tone, its centre-sample term above included, keeps its sign. So a
+range peak's phase advances with `s_d f0 + S N / (2 fs)`: at s_d = -1 its carrier is
+f0 - S N / (2 fs) (`Waveform.doppler_frequency_for`). The I/Q order is applied when the int16 pairs are written
 (`Receiver`). The default is docs/design.md §3's convention.
 
 Per-element gains (`element_gains`, what the calib files do not tell): the formula above assumes
@@ -281,9 +282,8 @@ def synthesize(
     tx_cyc = ((geom.tx_yz * yz_sign) @ u_tx[:, 1:].T) / lam  # (M, K)
     # Each slot's offset from the loop mean, in the beat term at the centre sample N / 2.
     centre_cyc = (lengths_t - loop_mean[:, None, :]) * (geom.slope * 0.5 * N / (C * geom.fs))
-    slow = lengths_t * (geom.f0 / C) + centre_cyc
-    if s_d != 1.0:
-        slow = s_d * slow
+    # s_d signs the 2 pi f0 L / c term only; the centre-sample term belongs to the beat tone.
+    slow = s_d * (lengths_t * (geom.f0 / C)) + centre_cyc
     b = _cis(slow + tx_cyc[None, :, :])
     b *= amplitude.astype(np.complex64)[None, None, :]
     rx = _cis(((geom.rx_yz * yz_sign) @ u_rx[:, 1:].T) / lam)  # (Q, K)
