@@ -260,7 +260,7 @@ def test_doppler_sign_mirrors_the_doppler_axis(frames):
     b = make_detector(_with(calib, FLIPS["doppler"]))(adc["doppler"][0])
 
     def cells(pc):
-        keys = zip(np.asarray(pc.range_bin), np.asarray(pc.doppler_bin), np.asarray(pc.valid))
+        keys = zip(*(np.asarray(x) for x in (pc.range_bin, pc.doppler_bin, pc.valid)), strict=True)
         v = np.asarray(pc.radial_velocity)
         return {(int(r), int(d)): v[i] for i, (r, d, ok) in enumerate(keys) if ok}
 

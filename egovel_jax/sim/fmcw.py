@@ -39,8 +39,8 @@ and RX array phases become `(2 pi / lambda)(s_az u_y y + s_el u_z z)` and the Do
 2 pi f0 L / c is multiplied by s_d, across loops and TX slots alike, as in docs/design.md §3's
 formula; the fast-time beat tone, its centre-sample term above included, keeps its sign. So a
 range peak's phase advances with `s_d f0 + S N / (2 fs)`: at s_d = -1 its carrier is
-f0 - S N / (2 fs) (`Waveform.doppler_frequency_for`). The I/Q order is applied when the int16 pairs are written
-(`Receiver`). The default is docs/design.md §3's convention.
+f0 - S N / (2 fs) (`Waveform.doppler_frequency_for`). The I/Q order is applied when the int16
+pairs are written (`Receiver`). The default is docs/design.md §3's convention.
 
 Per-element gains (`element_gains`, what the calib files do not tell): the formula above assumes
 identical isotropic elements and a plane wave. Each TX and RX element m additionally gets a
