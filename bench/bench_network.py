@@ -84,8 +84,9 @@ def bench_train(run_config, batch: int, repeats: int, seed: int = 0) -> dict:
     config = model_config(run_config)
     rng = np.random.default_rng(seed)
     graphdef, params, stats = steps.create_model(config, seed)
-    state = steps.init_train_state(graphdef, params, stats, run_config.train, seed)
-    statics = steps.train_step_args(run_config.train)
+    # The schedule's length does not change the step's cost: one step per "epoch" sizes it.
+    state = steps.init_train_state(graphdef, params, stats, run_config.train, seed, 1)
+    statics = steps.train_step_args(run_config.train, steps_per_epoch=1)
     cube = jnp.asarray(_cubes(rng, batch, config.input_shape))
     velocity = jnp.asarray(rng.uniform(size=(batch, 3)).astype(np.float32))
     weight = jnp.ones((batch,), jnp.float32)

@@ -76,10 +76,10 @@ def measure(spec: str, steps: int, seed: int = 0) -> dict:
     velocity = jnp.asarray(rng.uniform(size=(tc.batch_size, 3)).astype(np.float32))
     weight = jnp.ones((tc.batch_size,), jnp.float32)
     graphdef, params, stats = create_model(model, seed)
-    state = init_train_state(graphdef, params, stats, tc, seed)
+    state = init_train_state(graphdef, params, stats, tc, seed, 1)  # schedule length: no cost
     t0 = time.perf_counter()
     compiled = train_step.lower(
-        graphdef, *train_step_args(tc), state, cube, velocity, weight
+        graphdef, *train_step_args(tc, steps_per_epoch=1), state, cube, velocity, weight
     ).compile()
     compile_s = time.perf_counter() - t0
     analysis = compiled.memory_analysis()

@@ -212,7 +212,9 @@ CONFIGS: dict[str, RunConfig] = {
     # The CPU preset (docs/training.md): lr 1e-3 with the gradient norm clipped at 1 (the
     # paper's 1e-2 diverged on the simulated set), the mean warm-up and beta-NLL so that the
     # NLL's Sigma cannot stall the mean, global-phase augmentation (label- and
-    # distribution-preserving), checkpoints picked on validation MAE. Sized for the 20,000-frame
+    # distribution-preserving), checkpoints picked on validation MAE, the step decayed by a
+    # cosine over the run (docs/training.md: at equal epochs the validation MAE fell from
+    # 0.68 / 0.11 / 0.13 to 0.51 / 0.10 / 0.11 m/s). Sized for the 20,000-frame
     # cube set (`make data`): an epoch is 625 steps.
     "cpu": RunConfig(
         "cpu",
@@ -228,6 +230,7 @@ CONFIGS: dict[str, RunConfig] = {
             loss="beta_nll",
             beta=0.5,
             selection="mae",
+            lr_schedule="cosine",
         ),
         CubeConfig.cpu(),
     ),
