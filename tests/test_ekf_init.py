@@ -158,8 +158,12 @@ def test_levelling_takes_the_platforms_acceleration_out(x64, make):
     assert _up_error(_init_state(inputs, level_with_motion=False), R_TILT) > 0.15
     init = _init_state(inputs)
     assert _up_error(init, R_TILT) < 1e-4
-    # Exact frames: the tilt prior stays the given one (the fit's noise floor adds ~1e-4 rad).
-    assert np.sqrt(np.asarray(init.P)[0, 0]) == pytest.approx(0.03, abs=2e-4)
+    # Exact frames: the tilt prior is the given one and half the angle the correction turned
+    # the gravity by (the fit's noise floor adds ~1e-4 rad).
+    plain = _init_state(inputs, level_with_motion=False)
+    turn = _up_error(plain, R_TILT)  # the levelled attitude is the true one
+    expected = np.sqrt(0.03**2 + (turn / 2) ** 2)
+    assert np.sqrt(np.asarray(init.P)[0, 0]) == pytest.approx(expected, abs=2e-4)
 
 
 def test_a_noisy_source_widens_the_tilt_prior_by_its_fit(x64):
@@ -184,13 +188,14 @@ def test_a_noisy_source_widens_the_tilt_prior_by_its_fit(x64):
     s2 = np.maximum(1.4826 * mad, init_mod.MIN_FRAME_STD) ** 2
     var_s = s2 / np.sum((tt - tt.mean()) ** 2)
     k = init_mod.ACCEL_PRIOR_STD**2 / (init_mod.ACCEL_PRIOR_STD**2 + var_s)
-    expected = 0.03**2 + np.mean(var_s * k) / 9.80665**2
-    np.testing.assert_allclose(np.asarray(init.P)[0, 0], expected, rtol=1e-9)
-    assert np.sqrt(expected) > 0.04  # the noise counts: more than the 0.03 rad given
     # The levelling uses the accelerometer over the frames' span less the shrunk slope.
     ti = np.asarray(inputs.imu_timestamps)
     f = np.asarray(inputs.accel)[(ti >= tt[0]) & (ti <= tt[-1])].mean(axis=0)
     up = f - slope * k
+    turn = np.arccos(f @ up / np.linalg.norm(f) / np.linalg.norm(up))
+    expected = 0.03**2 + np.mean(var_s * k) / 9.80665**2 + (turn / 2) ** 2
+    np.testing.assert_allclose(np.asarray(init.P)[0, 0], expected, rtol=1e-6)
+    assert np.mean(var_s * k) / 9.80665**2 > 0.01**2  # the noise counts
     R0 = Rotation.from_quat(np.asarray(init.state.q_WI)).as_matrix()
     np.testing.assert_allclose(R0.T @ [0, 0, 1], up / np.linalg.norm(up), atol=1e-9)
 
@@ -211,3 +216,20 @@ def test_fewer_than_three_frames_level_on_the_accelerometer_alone(x64):
     a, b = _init_state(inputs), _init_state(inputs, level_with_motion=False)
     np.testing.assert_allclose(np.asarray(a.state.q_WI), np.asarray(b.state.q_WI), atol=1e-12)
     np.testing.assert_allclose(np.asarray(a.P), np.asarray(b.P), atol=1e-15)
+
+
+def test_the_start_has_finite_gradients_where_the_correction_vanishes(x64):
+    """A platform at rest: the correction vanishes and the two gravity vectors are parallel to
+    rounding; the start (its masked medians and the angle between them) stays differentiable."""
+    t = np.arange(0.0, 2.5, 0.005)
+    tr = 0.1 + 0.2 * np.arange(11)
+    accel = np.broadcast_to(R_TILT.T @ G, (t.size, 3)).copy()
+    inputs = ekf.make_filter_inputs(t, np.zeros((t.size, 3)), accel, tr, np.zeros((tr.size, 3)))
+    params = ekf.make_params(R_imu_radar=R_IR, p_imu_radar=P_IR)
+
+    def tilt_var(accel):
+        return ekf.init_from_data(params, inputs._replace(accel=accel)).P[0, 0]
+
+    assert _up_error(ekf.init_from_data(params, inputs), R_TILT) < 1e-9
+    g = jax.grad(tilt_var)(inputs.accel)
+    assert np.all(np.isfinite(np.asarray(g)))

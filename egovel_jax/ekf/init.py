@@ -128,8 +128,11 @@ def init_from_data(
       acceleration in the IMU frame, a_I = dv_I/dt + w_I x v_I (the body-frame derivative plus
       the transport term), is estimated from the radar frames of the velocity window, and the
       accelerometer's mean over the same span less it is levelled (`_platform_acceleration`);
-      the tilt variance of P0 grows by that estimate's variance over g^2. With fewer than 3
-      valid frames the first `static_duration` seconds are levelled as they are.
+      the tilt variance of P0 grows by that estimate's variance over g^2 and by (delta / 2)^2,
+      delta the angle the correction turns the gravity by: the frames' scatter cannot show a
+      source whose speed is off by a scale (a network on data unlike its training data), and
+      such a scale error leaves a part of delta in the tilt. With fewer than 3 valid frames
+      the first `static_duration` seconds are levelled as they are.
     - Velocity: the component-wise median of the valid radar measurements in the first
       `velocity_window` seconds after the first valid frame (one outlying frame among the
       ~5 of a second at 5 Hz does not move it; `velocity_window=0` uses the first valid frame
@@ -162,8 +165,13 @@ def init_from_data(
         w_span = span.astype(dtype)
         f_span = jnp.sum(inputs.accel * w_span[:, None], axis=0) / jnp.maximum(jnp.sum(w_span), 1.0)
         enough = enough & (jnp.sum(w_span) > 0)
-        f_mean = jnp.where(enough, f_span - a_I, f_mean)
-        tilt_var = tilt_var + jnp.where(enough, a_var, 0.0) / _G0**2
+        f_level = f_span - a_I
+        # The correction is only as good as the source's scale, which the frames' scatter does
+        # not show (a network on data unlike its training data is smooth but slow): half the
+        # angle it turns the gravity by counts as its own 1-sigma uncertainty.
+        turn = _angle_between(f_span, f_level)
+        f_mean = jnp.where(enough, f_level, f_mean)
+        tilt_var = tilt_var + jnp.where(enough, a_var / _G0**2 + (0.5 * turn) ** 2, 0.0)
     q_WI = _roll_pitch_quat(f_mean)
 
     v_W = jnp.zeros((3,), dtype=dtype)
@@ -191,6 +199,15 @@ def init_from_data(
         jnp.sqrt(tilt_var), yaw_std, velocity_std, gyro_bias_std, accel_bias_std, dtype
     )
     return FilterInit(state=state, P=P0)
+
+
+def _angle_between(a: Array, b: Array) -> Array:
+    """rad between two vectors, atan2(|a x b|, a . b), with a finite gradient where they are
+    parallel (the norm's derivative at 0 is guarded)."""
+    c = jnp.cross(a, b)
+    s2 = jnp.sum(c * c)
+    sin = jnp.where(s2 > 0, jnp.sqrt(jnp.where(s2 > 0, s2, 1.0)), 0.0)
+    return jnp.arctan2(sin, jnp.sum(a * b))
 
 
 def _imu_frame_velocities(params: FilterParams, inputs: FilterInputs):
