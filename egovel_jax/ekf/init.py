@@ -13,6 +13,7 @@ from jax import Array
 
 from egovel_jax import so3
 from egovel_jax.ekf.filter import FilterInit, FilterParams, NavState, measurement_covariance
+from egovel_jax.ekf.imu_presets import G0 as _G0
 from egovel_jax.ekf.inputs import FilterInputs
 from egovel_jax.ekf.robust import SourceState, initial_source_state
 
@@ -25,7 +26,6 @@ ACCEL_PRIOR_STD = 2.0
 MIN_FRAME_STD = 0.02
 #: The most frames of the velocity window the levelling fits (static shapes).
 LEVEL_FRAMES = 32
-_G0 = 9.80665
 
 
 def initial_covariance(
@@ -157,9 +157,14 @@ def init_from_data(
     weight = use.astype(dtype)
     f_mean = jnp.sum(inputs.accel * weight[:, None], axis=0) / jnp.sum(weight)
     tilt_var = jnp.asarray(tilt_std, dtype) ** 2
-    if level_with_motion and inputs.radar_velocity.shape[0] > 0:
+    n = inputs.radar_velocity.shape[0]
+    if n > 0:  # static shape: no frames, no velocity and no levelling on the motion
+        v_I, ok, gyro_r = _imu_frame_velocities(params, inputs)
+    if level_with_motion and n > 0:
         # The specific force over the frames' span, less the platform's acceleration there.
-        a_I, t_a, t_b, a_var, enough = _platform_acceleration(params, inputs, velocity_window)
+        a_I, t_a, t_b, a_var, enough = _platform_acceleration(
+            inputs, v_I, ok, gyro_r, velocity_window
+        )
         t_imu = inputs.imu_timestamps
         span = inputs.imu_valid & (t_imu >= t_a) & (t_imu <= t_b)
         w_span = span.astype(dtype)
@@ -175,9 +180,7 @@ def init_from_data(
     q_WI = _roll_pitch_quat(f_mean)
 
     v_W = jnp.zeros((3,), dtype=dtype)
-    n = inputs.radar_velocity.shape[0]
-    if n > 0:  # static shape: no frames, no velocity
-        v_I, ok, _ = _imu_frame_velocities(params, inputs)
+    if n > 0:
         j = jnp.argmax(ok)  # the first valid frame (0 when there is none: masked below)
         t = inputs.radar_timestamps
         in_window = ok & (t <= t[j] + velocity_window)
@@ -223,13 +226,14 @@ def _imu_frame_velocities(params: FilterParams, inputs: FilterInputs):
     return jnp.einsum("ij,nj->ni", params.R_imu_radar, z) - lever, ok, gyro
 
 
-def _platform_acceleration(params, inputs: FilterInputs, window: float):
+def _platform_acceleration(inputs: FilterInputs, v_I, ok, gyro, window: float):
     """The platform's mean acceleration in the IMU frame over the first frames, the span it is
     the mean over, and its variance: `(a_I (3,), t_a, t_b, var (m^2/s^4, the mean over the
     axes), enough)`.
 
-    The frames are the valid ones in the first `window` seconds after the first valid one (at
-    most `LEVEL_FRAMES`), [t_a, t_b] their span. Over it, the mean of a_I = dv_I/dt + w_I x v_I
+    `v_I`, `ok`, `gyro` are `_imu_frame_velocities`'. The frames are the valid ones in the
+    first `window` seconds after the first valid one (at most `LEVEL_FRAMES`), [t_a, t_b] their
+    span. Over it, the mean of a_I = dv_I/dt + w_I x v_I
     is the mean slope of the frames' IMU-frame velocities plus the mean transport term. The
     slope is Siegel's repeated median of the slopes between pairs of frames (aliased frames do
     not move it while they are fewer than half), the transport term the median over the frames
@@ -241,7 +245,6 @@ def _platform_acceleration(params, inputs: FilterInputs, window: float):
     s' = s k, var(s') = var(s) k, k = p^2 / (p^2 + var(s)). `enough`: at least 3 frames.
     """
     dtype = inputs.gyro.dtype
-    v_I, ok, gyro = _imu_frame_velocities(params, inputs)
     t = inputs.radar_timestamps
     j = jnp.argmax(ok)
     use = ok & (t <= t[j] + window)
