@@ -97,7 +97,12 @@ class Waveform:
     @property
     def velocity_resolution(self) -> float:
         """lambda_D / (2 * L * T_loop): one Doppler bin in radial velocity (m/s)."""
-        return self.doppler_wavelength / (2.0 * self.num_chirps_per_frame * self.loop_period)
+        return self.velocity_resolution_for(1)
+
+    def velocity_resolution_for(self, doppler_sign: int = 1) -> float:
+        """`velocity_resolution` at the slow-time carrier of `doppler_sign`'s board (m/s)."""
+        lam = self.doppler_wavelength_for(doppler_sign)
+        return lam / (2.0 * self.num_chirps_per_frame * self.loop_period)
 
     @property
     def max_unambiguous_velocity(self) -> float:
@@ -105,7 +110,11 @@ class Waveform:
 
         1.99 m/s for the cascade waveform; the Coloradar paper's 2.02 m/s uses c / f0.
         """
-        return self.doppler_wavelength / (4.0 * self.loop_period)
+        return self.max_unambiguous_velocity_for(1)
+
+    def max_unambiguous_velocity_for(self, doppler_sign: int = 1) -> float:
+        """`max_unambiguous_velocity` at the slow-time carrier of `doppler_sign`'s board (m/s)."""
+        return self.doppler_wavelength_for(doppler_sign) / (4.0 * self.loop_period)
 
 
 @dataclass(frozen=True)

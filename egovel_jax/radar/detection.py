@@ -346,10 +346,8 @@ def prepare_detection(calib: Calib, config: DetectionConfig = DetectionConfig())
     conv = calib.conventions
     s_az, s_el, s_d = conv.array_phase_sign, conv.array_phase_sign_elevation, conv.doppler_sign
     lam = wf.wavelength  # array phase: docs/design.md §3 steers with c / f0
-    lam_doppler = wf.doppler_wavelength_for(s_d)  # slow-time phase (module docstring)
-    # radial velocity per unit of f_D-scaled quantity: a doppler_sign -1 board's carrier is
-    # f0 - S N / (2 fs), so its bins, fold period and resolution are that much wider
-    v_scale = lam_doppler / wf.doppler_wavelength
+    # slow-time phase at the board's carrier (module docstring): f0 - S N / (2 fs) at s_d = -1
+    lam_doppler = wf.doppler_wavelength_for(s_d)
     d = ant.element_spacing
     positions = virtual_array_positions(ant)
     az_idx = azimuth_row_indices(ant, 0)
@@ -378,8 +376,8 @@ def prepare_detection(calib: Calib, config: DetectionConfig = DetectionConfig())
         threshold_scale=f32(alpha),
         noise_scale=f32(noise_scale),
         doppler_velocity=f32(velocity_axis(wf, num_doppler, config.cube.doppler_fftshift, s_d)),
-        velocity_resolution=f32(wf.velocity_resolution * v_scale),
-        velocity_period=f32(2.0 * wf.max_unambiguous_velocity * v_scale),
+        velocity_resolution=f32(wf.velocity_resolution_for(s_d)),
+        velocity_period=f32(2.0 * wf.max_unambiguous_velocity_for(s_d)),
         tdm_phase_rate=f32(s_d * 4.0 * np.pi * wf.chirp_period / lam_doppler),
         channel_slot=f32(slot),
         azimuth_channels=jnp.asarray(az_idx, jnp.int32),
