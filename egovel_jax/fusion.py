@@ -262,11 +262,14 @@ def source_inflation(
 
 
 def filter_params(
-    seq: coloradar.Sequence, cfg: FuseConfig, noise: SourceNoise = DEFAULT_NOISE
+    seq: coloradar.Sequence,
+    cfg: FuseConfig,
+    noise: SourceNoise = DEFAULT_NOISE,
+    imu: ImuNoisePreset | None = None,
 ) -> FilterParams:
     """The filter's parameters for `seq`: extrinsics from its calib, the IMU preset, the
     sources' noise models, and the robust rules (network-covariance mode; `run_methods` derives
-    the fixed-R mode)."""
+    the fixed-R mode). `imu`: `imu_noise_model(seq, cfg)`, when the caller already has it."""
     R_IR, p_IR = imu_radar_extrinsics(seq.calib)
     fixed = (
         np.diag(noise.network_variance) * source_inflation(seq, noise, cfg)
@@ -275,7 +278,7 @@ def filter_params(
     )
     scale = noise.network_cov_scale if cfg.network_cov_scale is None else cfg.network_cov_scale
     return ekf.make_params(
-        **imu_noise_model(seq, cfg).filter_kwargs(),
+        **(imu_noise_model(seq, cfg) if imu is None else imu).filter_kwargs(),
         **(ekf.ROBUST_DEFAULTS if cfg.robust else {}),
         R_imu_radar=R_IR,
         p_imu_radar=p_IR,
@@ -311,13 +314,14 @@ def filter_problem(
         np.where(ok[:, None, None], cov, np.eye(3)),
         ok,
     )
-    params = filter_params(seq, cfg, noise)
+    imu_model = imu_noise_model(seq, cfg)  # the stream's floor, once for the model and the start
+    params = filter_params(seq, cfg, noise, imu_model)
     if cfg.robust and cfg.init == "groundtruth":
         # Started from the truth the filter is a reference from the first frame: no warm-up.
         params = params._replace(health_warmup=params.health_warmup * 0.0)
     if cfg.init == "groundtruth":
         q, v, p = _imu_truth_at(seq, t0)
-        init = ekf.init_from_groundtruth(q, v, p, **imu_noise_model(seq, cfg).init_kwargs())
+        init = ekf.init_from_groundtruth(q, v, p, **imu_model.init_kwargs())
     else:
         # Levelling on a moving platform: walking and riding accelerations in the first
         # half second tilt the accelerometer's gravity by up to ~0.1 rad, so P0 says so (a P0
@@ -326,7 +330,7 @@ def filter_problem(
             params._replace(network_cov_weight=params.network_cov_weight * 0.0),
             inputs,
             tilt_std=DATA_INIT_TILT_STD,
-            **imu_noise_model(seq, cfg).init_kwargs(),
+            **imu_model.init_kwargs(),
         )
     return FilterProblem(inputs, init, params, ok, t0)
 
