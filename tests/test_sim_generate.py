@@ -15,6 +15,7 @@ from egovel_jax.sim import (
     SimConfig,
     default_set,
     default_set_bytes,
+    generate,
     read_truth,
     simulate_sequence,
 )
@@ -71,7 +72,7 @@ def test_file_contents_are_the_simulator_output(written):
     np.testing.assert_array_equal(seq.imu.timestamps, imu.timestamps)
 
 
-def test_reuse_force_and_parameter_mismatch(written):
+def test_reuse_force_and_parameter_mismatch(written, monkeypatch):
     root, res = written
     mtime = (res.path / SIM_TRUTH_FILE).stat().st_mtime_ns
     again = simulate_sequence("edgar_army_run5", root, SimConfig(duration=1.0), progress=False)
@@ -80,6 +81,11 @@ def test_reuse_force_and_parameter_mismatch(written):
         simulate_sequence("edgar_army5", root, SimConfig(duration=1.4), progress=False)
     with pytest.raises(ValueError, match="channel_errors=False"):
         simulate_sequence("outdoors2", root, SimConfig(channel_errors=False), progress=False)
+    # A sequence written by an older simulator is not reused either.
+    monkeypatch.setattr(generate, "SIM_VERSION", "0")
+    with pytest.raises(FileExistsError, match="other parameters.*sim_version.*--force"):
+        simulate_sequence("edgar_army5", root, SimConfig(duration=1.0), progress=False)
+    monkeypatch.undo()
     (root / "outdoors_run3").mkdir()
     with pytest.raises(FileExistsError, match="not a simulated sequence"):
         simulate_sequence("outdoors3", root, SimConfig(duration=1.0), progress=False)

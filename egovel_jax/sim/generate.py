@@ -81,7 +81,10 @@ from .trajectory import GRAVITY, RIDE, WALK, make_trajectory, smooth_process
 
 log = logging.getLogger("egovel_jax.sim")
 
-SIM_VERSION = "2"  # 2: movers met ahead, ground bounce, clutter floor, sensor and IMU realism
+# 2: movers met ahead, ground bounce, clutter floor, sensor and IMU realism; 3: coupling drift,
+# and a flipped Doppler sign read at its own carrier (`Waveform.doppler_frequency_for`). A
+# sequence written by an older version is not reused (`simulate_sequence` compares metadata).
+SIM_VERSION = "3"
 
 #: The paper's training and test sequences (Table I/II), the default simulated set with the
 #: validation runs below.
