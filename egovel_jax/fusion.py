@@ -387,6 +387,10 @@ def _filter_report(out: ekf.FilterOutputs) -> dict:
         "mean_nis": float(np.asarray(out.radar_nis)[np.asarray(out.radar_applied)].mean())
         if np.asarray(out.radar_applied).any()
         else None,
+        # > 2 sigma: the source's errors are not the white noise the filter assumes.
+        "innovation_lag1": metrics.innovation_whiteness(
+            out.radar_innovation, out.radar_innovation_cov, out.radar_applied
+        ),
     }
 
 

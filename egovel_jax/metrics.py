@@ -115,3 +115,41 @@ def calibration_curve(estimate, covariance, truth, levels=LEVELS):
     k = norm.ppf(0.5 + np.asarray(levels) / 2)
     observed = (z[None, :, :] <= k[:, None, None]).mean(1)
     return np.asarray(levels), observed
+
+
+def innovation_whiteness(innovation, innovation_cov, applied) -> dict:
+    """Lag-1 autocorrelation of a filter's normalised innovations, per measurement axis.
+
+    A consistent Kalman filter's innovations are white (Mehra's test of optimality): with
+    nu_k,i = y_k,i / sqrt(S_k,ii) over the applied frames in order,
+
+        r1_i = sum_k nu_k,i nu_k+1,i / sum_k nu_k,i^2,
+
+    is about 0 +- 1 / sqrt(n). A source whose errors are correlated in time but fed as white
+    noise makes r1 positive (the filter follows a slow error and its innovations keep their
+    sign); an overcorrecting one makes it negative. It needs no ground truth, so it is the
+    check of the measurement model on real data.
+
+    Args:
+        innovation: (N, 3) y_k; innovation_cov: (N, 3, 3) S_k; applied: (N,) bool, the frames
+            the update used (others are left out, and the lag is taken over what remains).
+
+    Returns:
+        {"lag1": [x, y, z], "frames": n, "sigma": 1 / sqrt(n)}; lag1 and sigma are None with
+        fewer than 3 frames.
+    """
+    y = np.asarray(innovation, np.float64)
+    S = np.asarray(innovation_cov, np.float64)
+    use = np.asarray(applied, bool)
+    if y.ndim != 2 or y.shape[1] != 3 or S.shape != y.shape + (3,) or use.shape != y.shape[:1]:
+        raise ValueError(
+            f"innovation (N, 3), innovation_cov (N, 3, 3), applied (N,): found {y.shape}, "
+            f"{S.shape}, {use.shape}"
+        )
+    use = use & _finite_rows(y, S)
+    n = int(use.sum())
+    if n < 3:
+        return {"lag1": None, "frames": n, "sigma": None}  # JSON null, as fuse.json writes it
+    nu = y[use] / np.sqrt(np.diagonal(S[use], axis1=1, axis2=2))
+    r1 = (nu[1:] * nu[:-1]).sum(0) / np.maximum((nu * nu).sum(0), np.finfo(np.float64).tiny)
+    return {"lag1": r1.tolist(), "frames": n, "sigma": 1.0 / math.sqrt(n)}

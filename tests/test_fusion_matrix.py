@@ -175,7 +175,8 @@ def test_doppler_lsq_with_correlated_errors_fuses_to_a_consistent_covariance():
     """Doppler LSQ errors that persist (AR(1), rho 0.95, honest marginal sigma 5 cm/s): fed
     as white, the fused covariance is overconfident (NEES 61 for 3 degrees of freedom); with
     the correlation time fitted on a validation draw it is 4.8, and the fused MAE still meets
-    the bound."""
+    the bound. Either way fuse's report flags its innovations as correlated (lag-1
+    autocorrelation 0.8-0.9), and not those of the white network source beside it."""
     seq, truth = _imu_case(IMU_CASES["tactical"])
     n = truth.shape[0]
     dt = float(np.median(np.diff(seq.radar_timestamps)))
@@ -189,14 +190,20 @@ def test_doppler_lsq_with_correlated_errors_fuses_to_a_consistent_covariance():
     tau = correlation_time(val_mean - truth, np.zeros(n), dt)
     net = (truth + rng.normal(0, 0.3, truth.shape), np.broadcast_to(0.09 * np.eye(3), (n, 3, 3)))
     lsq = source()
-    nees = {}
+    nees, lag1 = {}, {}
     for name, tau_used in (("white", (0.0, 0.0, 0.0)), ("fitted", tuple(tau))):
         noise = SourceNoise(lsq_sigma_scale=(1.0, 1.0, 1.0), lsq_floor=0.0,
                             lsq_correlation_time=tau_used)  # fmt: skip
         cfg = FuseConfig(correlated_noise="both")
-        est = run_methods(seq, *net, truth, cfg, classical=lsq, noise=noise)
+        reports = {}
+        est = run_methods(seq, *net, truth, cfg, classical=lsq, noise=noise, reports=reports)
         summary = summarise(est, truth)
         nees[name] = summary["doppler_lsq_ekf"]["nees"]
+        lag1[name] = reports["doppler_lsq_ekf"]["innovation_lag1"]
+        white_source = reports["cvrdcnet_ekf_vm_sigma"]["innovation_lag1"]
+        # The report says which source is not white: the inflation scales R, it does not whiten.
+        assert np.all(np.asarray(lag1[name]["lag1"]) > 5 * lag1[name]["sigma"]), lag1[name]
+        assert np.all(np.abs(white_source["lag1"]) < 3 * white_source["sigma"]), white_source
         if name == "fitted":
             _assert_never_hurts(summary, (("doppler_lsq_ekf", "doppler_lsq"),), "correlated lsq")
     assert nees["white"] > 20 and nees["fitted"] < 8, nees

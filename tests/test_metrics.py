@@ -37,3 +37,39 @@ def test_uncertainty_metrics_match_scipy_and_are_consistent(rng):
     over = metrics.uncertainty_metrics(est, S / 4, truth)
     assert over["nees"] == pytest.approx(12.0, rel=0.06)
     assert all(c < 0.45 for c in over["coverage_1sigma"])
+
+
+def _ar1(rng, n, rho):
+    x = np.zeros(n)
+    x[0] = rng.normal()
+    for t in range(1, n):
+        x[t] = rho * x[t - 1] + rng.normal() * np.sqrt(1 - rho**2)
+    return x
+
+
+def test_innovation_whiteness_recovers_the_ar1_coefficient(rng):
+    """Normalised innovations that are AR(1) with rho = 0.8, white, and rho = -0.5 give
+    lag-1 autocorrelations of 0.8, 0 and -0.5 (the AR(1) closed form, within 4 / sqrt(n)),
+    whatever each frame's S; frames that were not applied, or are not finite, are left out."""
+    n = 4000
+    nu = np.stack([_ar1(rng, n, 0.8), rng.normal(size=n), _ar1(rng, n, -0.5)], axis=1)
+    sd = np.exp(rng.normal(size=(n, 3)))  # S_ii varies from frame to frame
+    A = rng.normal(size=(n, 3, 3)) * 0.3
+    S = A @ A.transpose(0, 2, 1)
+    S[:, np.arange(3), np.arange(3)] = sd**2
+    y = nu * sd
+    applied = np.ones(n, bool)
+    # interleave frames that were not applied and one NaN row: they must not count
+    junk = rng.normal(size=(500, 3)) * 100.0
+    y_all = np.concatenate([y[:2000], junk, y[2000:]])
+    S_all = np.concatenate([S[:2000], np.broadcast_to(np.eye(3), (500, 3, 3)), S[2000:]])
+    applied_all = np.concatenate([applied[:2000], np.zeros(500, bool), applied[2000:]])
+    y_all[0] = np.nan
+    w = metrics.innovation_whiteness(y_all, S_all, applied_all)
+    assert w["frames"] == n - 1
+    np.testing.assert_allclose(w["lag1"], [0.8, 0.0, -0.5], atol=4 / np.sqrt(n))
+    assert w["sigma"] == pytest.approx(1 / np.sqrt(n - 1))
+    few = metrics.innovation_whiteness(y[:2], S[:2], applied[:2])
+    assert few == {"lag1": None, "frames": 2, "sigma": None}
+    with pytest.raises(ValueError, match="innovation_cov"):
+        metrics.innovation_whiteness(y, S[:, :2], applied)
