@@ -215,14 +215,15 @@ CONFIGS: dict[str, RunConfig] = {
     # distribution-preserving), checkpoints picked on validation MAE, the step decayed by a
     # cosine over the run (docs/training.md: at equal epochs the validation MAE fell from
     # 0.68 / 0.11 / 0.13 to 0.51 / 0.10 / 0.11 m/s). Sized for the 20,000-frame
-    # cube set (`make data`): an epoch is 625 steps.
+    # cube set (`make data`): an epoch is 625 steps, about 17 min on 2 cores at 20 frames/s,
+    # so five epochs keep `make train` within its 90 min (and equal ten over 10,000 frames).
     "cpu": RunConfig(
         "cpu",
         CPU,
         TrainConfig(
             batch_size=32,
             learning_rate=1e-3,
-            epochs=8,
+            epochs=5,
             patience=3,
             grad_clip_norm=1.0,
             augment_global_phase=True,
