@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 from scipy.stats import multivariate_normal
 
 from egovel_jax import metrics
@@ -40,11 +41,10 @@ def test_uncertainty_metrics_match_scipy_and_are_consistent(rng):
 
 
 def _ar1(rng, n, rho):
-    x = np.zeros(n)
-    x[0] = rng.normal()
-    for t in range(1, n):
-        x[t] = rho * x[t - 1] + rng.normal() * np.sqrt(1 - rho**2)
-    return x
+    """(n,) unit-variance AR(1) series, x_t = rho x_t-1 + sqrt(1 - rho^2) e_t, by lfilter
+    (a 1000-sample burn-in stands for the stationary start)."""
+    e = rng.normal(size=n + 1000) * np.sqrt(1 - rho**2)
+    return lfilter([1.0], [1.0, -rho], e)[1000:]
 
 
 def test_innovation_whiteness_recovers_the_ar1_coefficient(rng):
