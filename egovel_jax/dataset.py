@@ -166,6 +166,10 @@ class ArraySource:
         scale = np.asarray(norm.cube_scale, np.float32)[None, :, None, None]
         self._cubes = (cubes / scale).astype(np.complex64)
         self._velocity = np.asarray(norm.normalise_velocity(velocities), np.float32)
+        # The labels in m/s and the rows of each split, named as the file-backed sources name
+        # them (`train.mean_predictor_mae` reads them).
+        self.velocity = velocities.astype(np.float64)
+        self.split_rows = self._splits
 
     def _split(self, split: str) -> np.ndarray:
         if split not in self._splits:

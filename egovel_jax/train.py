@@ -221,8 +221,12 @@ def plot_learning_curve(history: list[dict], path: str | Path) -> None:
     ax_loss.set_xlabel("epoch")
     ax_loss.set_ylabel("loss (NLL + reg., normalised units)")
     ax_loss.legend()
+    baseline = history[-1].get("val_mae_mean_predictor") if history else None
     for i, axis in enumerate("xyz"):
-        ax_mae.plot(epochs, [r["val_mae"][i] for r in history], label=f"v_{axis}")
+        line = ax_mae.plot(epochs, [r["val_mae"][i] for r in history], label=f"v_{axis}")[0]
+        if baseline is not None:
+            ax_mae.axhline(baseline[i], color=line.get_color(), ls="--", lw=0.8,
+                           label=f"v_{axis}, training mean")  # fmt: skip
     ax_mae.set_xlabel("epoch")
     ax_mae.set_ylabel("validation MAE (m/s)")
     ax_mae.legend()
@@ -495,6 +499,17 @@ def train_epoch(run: _Run, state: TrainState, epoch: int) -> tuple[TrainState, f
     return state, train_loss
 
 
+def mean_predictor_mae(source: BatchSource) -> list[float] | None:
+    """Validation MAE per axis (m/s) of predicting the training split's mean velocity for every
+    frame: the trivial baseline a network has to beat. None for a source that does not expose
+    its labels (`velocity` and `split_rows`, as `FrameDataset` and `CubeDataset` do)."""
+    velocity, rows = getattr(source, "velocity", None), getattr(source, "split_rows", None)
+    if velocity is None or rows is None:
+        return None
+    v = np.asarray(velocity, np.float64)
+    return np.abs(v[rows["val"]] - v[rows["train"]].mean(axis=0)).mean(axis=0).tolist()
+
+
 def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int):
     """Train one epoch, validate, update early stopping, checkpoint and report."""
     tc = run.config.train
@@ -516,6 +531,7 @@ def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int)
         "val_nll": val.nll,
         "val_mae": val.mae.tolist(),
         "val_rmse": val.rmse.tolist(),
+        "val_mae_mean_predictor": mean_predictor_mae(run.source),
         "selection": tc.selection,
         "selection_value": selected,
         "best": bool(improved),

@@ -128,6 +128,12 @@ def run(args: TrainArgs) -> None:
         f"best validation {result.history[0]['selection'] if result.history else 'loss'} "
         f"{result.best_val_loss:.4f}"
         + (f", val MAE x/y/z {', '.join(f'{v:.3f}' for v in best['val_mae'])} m/s" if best else "")
+        + (
+            f" (predicting the training mean: "
+            f"{', '.join(f'{v:.3f}' for v in best['val_mae_mean_predictor'])})"
+            if best and best.get("val_mae_mean_predictor")
+            else ""
+        )
     )
 
 

@@ -232,7 +232,18 @@ def uninterrupted(source, tmp_path_factory):
     return T.train(TINY, source, out, seed=0, progress=False)
 
 
-def test_train_writes_metrics_curve_and_checkpoints(uninterrupted):
+def test_mean_predictor_baseline_by_hand():
+    """Train labels (1, 0, 0) and (3, 0, 0): the mean predicts (2, 0, 0); on the validation
+    labels (2, 1, 0), (2, 0, 0) and (5, 0, -1) its MAE is (1, 1/3, 1/3) (the validation mean
+    would give 4/3 in x). A source that does not expose its labels has no baseline."""
+    cubes = np.ones((5, *CUBE), np.complex64)
+    v = np.array([[1.0, 0, 0], [3.0, 0, 0], [2.0, 1, 0], [2.0, 0, 0], [5.0, 0, -1]])
+    src = D.ArraySource(cubes, v, {"train": [0, 1], "val": [2, 3, 4]})
+    np.testing.assert_allclose(T.mean_predictor_mae(src), [1.0, 1 / 3, 1 / 3])
+    assert T.mean_predictor_mae(object()) is None
+
+
+def test_train_writes_metrics_curve_and_checkpoints(uninterrupted, source):
     r = uninterrupted
     assert r.epochs_completed == 4 and len(r.history) == 4
     lines = (r.run_dir / T.METRICS_FILE).read_text().splitlines()
@@ -240,6 +251,8 @@ def test_train_writes_metrics_curve_and_checkpoints(uninterrupted):
     assert [x["epoch"] for x in records] == [1, 2, 3, 4]
     assert records == r.history
     assert all(len(x["val_mae"]) == 3 and np.isfinite(x["val_loss"]) for x in records)
+    baseline = T.mean_predictor_mae(source)
+    assert len(baseline) == 3 and all(x["val_mae_mean_predictor"] == baseline for x in records)
     assert [x["step"] for x in records] == [3, 6, 9, 12]  # 24 frames / batch 8
     png = (r.run_dir / T.CURVE_FILE).read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
