@@ -68,15 +68,16 @@ fuse: $(STAMP)
 evaluate: $(STAMP)
 	EGOVEL_SIM_DATA=$(SIM_DIR) $(PY) -m experiments.evaluate --checkpoint $(RUN_DIR) --out $(OUT)
 
-# The whole chain at a newcomer's size, in its own folders (7 min and about 5 GB on 2 cores):
-# the default set at 15 % of its lengths, 1,600 + 200 training cubes in 10 s sequences, two
-# epochs of the CPU model, then outdoor0 fused and its table printed. It shows the pipeline
-# working, not the accuracy: that needs `make data` and `make train` at their defaults.
+# The whole chain at a newcomer's size, in its own folders (8.5 min and about 5 GB on 2 cores,
+# after the setup): the default set at 15 % of its lengths, 1,600 + 200 training cubes in 10 s
+# sequences, five epochs of the CPU model (its validation MAE beats predicting the training
+# mean in x, y and z, in y and z by 1 mm/s), then outdoor0 fused and its table printed. It
+# shows the pipeline working, not the accuracy: that needs `make data` and `make train`.
 DEMO_DIR ?= data/demo
 DEMO_RUN ?= runs/demo
 DEMO_OUT ?= results/demo
 DEMO := SIM_DIR=$(DEMO_DIR) RUN_DIR=$(DEMO_RUN) OUT=$(DEMO_OUT) DURATION_SCALE=0.15 \
-	TRAIN_FRAMES=1600 VAL_FRAMES=200 CUBE_SEQ_SECONDS=10 EPOCHS=2 CONFIG=cpu
+	TRAIN_FRAMES=1600 VAL_FRAMES=200 CUBE_SEQ_SECONDS=10 EPOCHS=5 CONFIG=cpu
 
 demo-data: $(STAMP)
 	$(MAKE) data $(DEMO)
