@@ -274,5 +274,5 @@ def test_make_demo_stays_in_its_own_folders(tmp_path):
     ]  # fmt: skip
     for c in commands:
         assert "data/sim" not in c and "runs/" not in c and "results/" not in c, c
-    assert "--train-frames 1600" in commands[2] and "--epochs 2" in commands[3]
+    assert "--train-frames 1600" in commands[2] and "--epochs 5" in commands[3]
     assert f"EGOVEL_SIM_DATA={tmp_path}/sim" in commands[4]
