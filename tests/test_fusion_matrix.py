@@ -50,13 +50,12 @@ def imu_case(request):
 
 #: Cases where the inequality is not met yet (measured; the issue stays open on them). Marked
 #: xfail, not strict, so the suite reports them on every run and a fix shows as XPASS:
-#: - far_off started from the truth (tactical, rotated mount): the first frame is applied
-#:   (an axis is distrusted on the second) and dead reckoning from the slightly changed state
-#:   drifts differently, 0.02-0.06 m/s over the bound on one axis;
+#: - far_off on the rotated mount: the first frame is applied (an axis is distrusted on the
+#:   second) and dead reckoning from the slightly changed state drifts differently, over the
+#:   bound on one axis (the tactical case met it once the start levelled on the motion);
 #: - biased / rotated mount: the 0.3 m/s x bias leaks into y through the attitude, 0.0005 over.
 KNOWN_GAPS = {
     ("rotated_mount", "far_off"),
-    ("tactical", "far_off"),
     ("rotated_mount", "biased"),
 }
 
