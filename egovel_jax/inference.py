@@ -39,7 +39,7 @@ from .radar import CubeConfig
 
 
 LOSSES = ("nll", "beta_nll")
-SELECTIONS = ("loss", "mae")
+SELECTIONS = ("loss", "mae", "mae_skill")
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -72,8 +72,11 @@ class TrainConfig:
         loss: "nll" (the paper's) or "beta_nll" (`nn.loss.beta_nll`, weight `beta`).
         beta: beta-NLL's exponent (0 is the NLL, 1 gives the mean a squared-error gradient).
         selection: the validation figure that picks the best checkpoint and drives early
-            stopping: "loss" (the training loss on validation) or "mae" (the sum of the per-axis
-            MAE in m/s). Both are recorded every epoch either way.
+            stopping: "loss" (the training loss on validation), "mae" (the sum of the per-axis
+            MAE in m/s) or "mae_skill" (the sum over axes of the MAE divided by the MAE of
+            predicting the training mean, `train.mean_predictor_mae`: each axis counts by how
+            much of the trivial error it removes, so x's metres per second do not outweigh
+            y's and z's centimetres). All are recorded every epoch either way.
         mean_warmup_epochs: for this many first epochs the mean head is fitted by squared error
             and the covariance head by the NLL of the *detached* mean,
             `|v - mu|^2 + NLL(sg(mu), L)`; afterwards the paper's NLL trains both. Why: with

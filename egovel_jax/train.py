@@ -378,6 +378,11 @@ def resolve_config(run_config: RunConfig, source: BatchSource, epochs: int | Non
     for split in ("train", "val"):
         if source.num_frames(split) == 0:
             raise ValueError(f"the data source has no {split!r} frames; training needs both")
+    if run_config.train.selection == "mae_skill" and mean_predictor_mae(source) is None:
+        raise ValueError(
+            'TrainConfig.selection="mae_skill" needs a data source that exposes its labels '
+            "(velocity and split_rows, as FrameDataset and CubeDataset do)"
+        )
     return dataclasses.replace(
         run_config, model=run_config.model.with_input_shape(source.cube_shape)
     )
@@ -510,6 +515,16 @@ def mean_predictor_mae(source: BatchSource) -> list[float] | None:
     return np.abs(v[rows["val"]] - v[rows["train"]].mean(axis=0)).mean(axis=0).tolist()
 
 
+def _selection_value(selection: str, val: EvalResult, source: BatchSource) -> float:
+    """The figure `TrainConfig.selection` names (lower is better)."""
+    if selection == "loss":
+        return float(val.loss)
+    if selection == "mae":
+        return float(np.sum(val.mae))
+    baseline = mean_predictor_mae(source)  # present: `resolve_config` checked the source
+    return float(np.sum(np.asarray(val.mae) / np.maximum(baseline, 1e-9)))
+
+
 def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int):
     """Train one epoch, validate, update early stopping, checkpoint and report."""
     tc = run.config.train
@@ -518,7 +533,7 @@ def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int)
     train_time = time.perf_counter() - t0
     val = evaluate(_trained_model(run, state), run.source, "val", batch_size=tc.batch_size,
                    train_config=tc, mesh=run.mesh)  # fmt: skip
-    selected = val.loss if tc.selection == "loss" else float(np.sum(val.mae))
+    selected = _selection_value(tc.selection, val, run.source)
     stopping, improved = update_early_stopping(
         done.stopping, epoch, selected, patience=tc.patience, min_delta=tc.min_delta,
         min_epochs=tc.mean_warmup_epochs,

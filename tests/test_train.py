@@ -308,6 +308,28 @@ def test_checkpoints_selected_on_validation_mae_with_beta_nll(source, tmp_path):
     assert best is not None and r.best_val_loss == min(maes)
 
 
+def test_checkpoints_selected_on_validation_skill(source, tmp_path):
+    """selection="mae_skill": each epoch's value is the sum over axes of its validation MAE
+    over the training-mean predictor's, and the best epoch is the lowest of them. A source
+    without labels is refused before training starts."""
+    train_config = I.TrainConfig(**{**TINY.train.to_dict(), "selection": "mae_skill"})
+    run = I.RunConfig(TINY.name, TINY.model, train_config)
+    r = T.train(run, source, tmp_path / "skill", seed=0, progress=False)
+    v, rows = source.velocity, source.split_rows
+    baseline = np.abs(v[rows["val"]] - v[rows["train"]].mean(0)).mean(0)
+    skill = [float(np.sum(np.asarray(h["val_mae"]) / baseline)) for h in r.history]
+    np.testing.assert_allclose([h["selection_value"] for h in r.history], skill, rtol=1e-12)
+    assert r.best_epoch == int(np.argmin(skill)) + 1
+
+    class Unlabelled:
+        norm, cube_shape = source.norm, source.cube_shape
+        num_frames, batches = source.num_frames, source.batches
+
+    with pytest.raises(ValueError, match="mae_skill.*labels"):
+        T.train(run, Unlabelled(), tmp_path / "unlabelled", seed=0, progress=False)
+    assert not (tmp_path / "unlabelled").exists()
+
+
 def test_early_stopping_rule():
     state = T.EarlyStopping()
     seen = []
