@@ -218,8 +218,9 @@ CONFIGS: dict[str, RunConfig] = {
     # distribution-preserving), checkpoints picked on validation MAE, the step decayed by a
     # cosine over the run (docs/training.md: at equal epochs the validation MAE fell from
     # 0.68 / 0.11 / 0.13 to 0.51 / 0.10 / 0.11 m/s). Sized for the 20,000-frame
-    # cube set (`make data`): an epoch is 625 steps, about 17 min on 2 cores at 20 frames/s,
-    # so five epochs keep `make train` within its 90 min (and equal ten over 10,000 frames).
+    # cube set (`make data`): an epoch is 625 steps, 13-18 min on 2 cores (10,000-frame epochs
+    # took 374-552 s), so five epochs keep `make train` near its 90 min budget; they are as
+    # many steps as the ten over 10,000 frames of docs/training.md.
     "cpu": RunConfig(
         "cpu",
         CPU,
