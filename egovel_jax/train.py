@@ -285,6 +285,7 @@ class _Run(NamedTuple):
     writer: bool  # this process writes the run's JSON, JSONL and PNG (process 0)
     progress: bool
     steps_per_epoch: int  # sizes a cosine learning-rate schedule
+    baseline_mae: list | None  # `mean_predictor_mae(source)`: fixed for the run
 
 
 class _Progress(NamedTuple):
@@ -340,7 +341,8 @@ def train(
     steps_per_epoch = math.ceil(source.num_frames("train") / run_config.train.batch_size)
     graphdef, state = _initial_state(run_config, seed, mesh, steps_per_epoch)
     run = _Run(run_config, source, run_dir, int(seed), mesh, graphdef,
-               jax.process_index() == 0, progress, steps_per_epoch)  # fmt: skip
+               jax.process_index() == 0, progress, steps_per_epoch,
+               mean_predictor_mae(source))  # fmt: skip
     store = ckpt.RunCheckpoints(run_dir)
     try:
         state, done = _restore(store, state, resume, run_dir)
@@ -515,14 +517,14 @@ def mean_predictor_mae(source: BatchSource) -> list[float] | None:
     return np.abs(v[rows["val"]] - v[rows["train"]].mean(axis=0)).mean(axis=0).tolist()
 
 
-def _selection_value(selection: str, val: EvalResult, source: BatchSource) -> float:
-    """The figure `TrainConfig.selection` names (lower is better)."""
+def _selection_value(selection: str, val: EvalResult, baseline_mae: list | None) -> float:
+    """The figure `TrainConfig.selection` names (lower is better). `baseline_mae` is present
+    for "mae_skill" (`resolve_config` checked the source)."""
     if selection == "loss":
         return float(val.loss)
     if selection == "mae":
         return float(np.sum(val.mae))
-    baseline = mean_predictor_mae(source)  # present: `resolve_config` checked the source
-    return float(np.sum(np.asarray(val.mae) / np.maximum(baseline, 1e-9)))
+    return float(np.sum(np.asarray(val.mae) / np.maximum(baseline_mae, 1e-9)))
 
 
 def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int):
@@ -533,7 +535,7 @@ def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int)
     train_time = time.perf_counter() - t0
     val = evaluate(_trained_model(run, state), run.source, "val", batch_size=tc.batch_size,
                    train_config=tc, mesh=run.mesh)  # fmt: skip
-    selected = _selection_value(tc.selection, val, run.source)
+    selected = _selection_value(tc.selection, val, run.baseline_mae)
     stopping, improved = update_early_stopping(
         done.stopping, epoch, selected, patience=tc.patience, min_delta=tc.min_delta,
         min_epochs=tc.mean_warmup_epochs,
@@ -546,7 +548,7 @@ def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int)
         "val_nll": val.nll,
         "val_mae": val.mae.tolist(),
         "val_rmse": val.rmse.tolist(),
-        "val_mae_mean_predictor": mean_predictor_mae(run.source),
+        "val_mae_mean_predictor": run.baseline_mae,
         "selection": tc.selection,
         "selection_value": selected,
         "best": bool(improved),
