@@ -57,6 +57,15 @@ DATA_INIT_TILT_STD = 0.03
 FILTER_METHODS = ("imu_only", "cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma")
 METHODS = ("cvrdcnet", *FILTER_METHODS)
 CLASSICAL_METHODS = ("doppler_lsq", "doppler_lsq_ekf")
+#: Lower bound of the online noise scale lambda of `cvrdcnet_ekf_vm` (the robust rules' is 1/4).
+#: Its fixed R is one number for every frame: the validation MSE times the correlation-time
+#: inflation (sigma x 0.89 m/s for a network whose validation MAE is 0.35), so on a sequence
+#: where the network does better than on validation the source must be able to earn more trust.
+#: Measured on cached predictions of runs/exp_cos10 (docs/fusion.md): `_vm` x on the four
+#: default test runs 0.115 / 0.197 / 0.232 / 0.031 -> 0.097 / 0.181 / 0.217 / 0.025 m/s, and the
+#: foreign mine 0.106 -> 0.088 (bound 0.097). The network-covariance modes keep 1/4: their scale
+#: is calibrated per frame, and 1/16 there cost the foreign ride 0.41 -> 0.46 in x.
+FIXED_R_NOISE_SCALE_MIN = 1.0 / 16.0
 #: `FuseConfig.correlated_noise`: which sources get their correlation-time inflation.
 CORRELATED_NOISE_MODES = ("network", "both", "off")
 #: `FuseConfig.imu_noise`: the white densities from the preset raised to the stream's floor, or
@@ -424,11 +433,12 @@ def run_methods(
     t_radar = seq.radar_timestamps
     problem = filter_problem(seq, net_mean, net_cov, cfg, noise)
     valid, inputs, init, base = problem.valid, problem.inputs, problem.init, problem.params
-    params = {
-        "imu_only": base,
-        "cvrdcnet_ekf_vm": base._replace(network_cov_weight=base.network_cov_weight * 0.0),
-        "cvrdcnet_ekf_vm_sigma": base,
-    }
+    fixed_r = base._replace(network_cov_weight=base.network_cov_weight * 0.0)
+    if cfg.robust:
+        fixed_r = fixed_r._replace(
+            noise_scale_min=jnp.minimum(fixed_r.noise_scale_min, FIXED_R_NOISE_SCALE_MIN)
+        )
+    params = {"imu_only": base, "cvrdcnet_ekf_vm": fixed_r, "cvrdcnet_ekf_vm_sigma": base}
     runs = {name: inputs for name in params}
     runs["imu_only"] = inputs._replace(radar_valid=np.zeros_like(np.asarray(inputs.radar_valid)))
     # The network's correlated errors (fixed R: in filter_params); the map's output likewise.
@@ -480,6 +490,7 @@ def run_methods(
         c = np.asarray(out.radar_velocity_cov, np.float64)
         pos, quat = _filter_trajectory(out, R_IR, p_IR)
         rep = _filter_report(out)
+        rep["noise_scale_bounds"] = [float(prm.noise_scale_min), float(prm.noise_scale_max)]
         if name != "imu_only" and (rep["frames_rejected"] or rep["frames_gated"]):
             log.info(
                 "%s %s: of %d frames %d rejected (source distrusted), %d gated; axes distrusted "

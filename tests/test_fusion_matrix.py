@@ -102,6 +102,28 @@ def test_the_start_comes_from_the_credible_source():
         assert reports["init_source"] == expected
 
 
+def test_the_fixed_r_can_earn_more_trust_than_the_network_covariance_modes():
+    """`cvrdcnet_ekf_vm`'s one validation variance may be far too loose for a sequence: its noise
+    scale may go down to 1/16 (`FIXED_R_NOISE_SCALE_MIN`), the per-frame modes' to 1/4, the
+    plain EKF's nowhere; fuse.json reports the bounds."""
+    from egovel_jax.fusion import FIXED_R_NOISE_SCALE_MIN
+
+    seq, truth = _imu_case(IMU_CASES["tactical"])
+    rng = np.random.default_rng(1)
+    mean, cov = _source("honest", truth, rng)  # sigma 0.05, where validation said 1 m/s
+    loose = SourceNoise(network_variance=(1.0, 1.0, 1.0))
+    reports: dict = {}
+    run_methods(seq, mean, cov, truth, FuseConfig(), noise=loose, reports=reports)
+    vm, vm_sigma = reports["cvrdcnet_ekf_vm"], reports["cvrdcnet_ekf_vm_sigma"]
+    assert vm["noise_scale_bounds"] == [FIXED_R_NOISE_SCALE_MIN, 100.0]
+    assert vm_sigma["noise_scale_bounds"] == [0.25, 100.0]
+    # the honest source is 20x better than its R: the scale uses the range below 1/4
+    assert np.all(np.asarray(vm["noise_scale_final"]) < 0.2), vm["noise_scale_final"]
+    plain: dict = {}
+    run_methods(seq, mean, cov, truth, FuseConfig(robust=False), noise=loose, reports=plain)
+    assert plain["cvrdcnet_ekf_vm"]["noise_scale_bounds"] == [1.0, 1.0]
+
+
 def test_fuse_config_refuses_an_unknown_update():
     with pytest.raises(ValueError, match="FuseConfig.update: expected one of"):
         FuseConfig(update="kalman")
@@ -142,7 +164,10 @@ def test_a_source_with_correlated_errors_counts_once_per_correlation_time():
     """A network whose forward-speed error persists (AR(1), rho 0.97 per 0.2 s frame, sigma
     1 m/s: what ours does on the longboard): with the correlation time fitted on a validation
     draw, its R and Sigma are inflated by tau / dt and the fused x error is less than half that
-    of a white-noise fit, within the bound; the white fit follows the source."""
+    of a white-noise fit, within the bound; the white fit follows the source. `_vm` keeps less
+    of the gain (measured 0.33 against 0.46 m/s; 0.21 with the noise scale bounded at 1/4):
+    its noise scale may go down to 1/16, and covariance matching reads an error that moves
+    slowly as a small one and takes part of the inflation back."""
     seq, truth = _imu_case(IMU_CASES["tactical"])
     n = truth.shape[0]
     dt = float(np.median(np.diff(seq.radar_timestamps)))
@@ -165,9 +190,9 @@ def test_a_source_with_correlated_errors_counts_once_per_correlation_time():
         maes[name] = summary
     pairs = (("cvrdcnet_ekf_vm", "cvrdcnet"), ("cvrdcnet_ekf_vm_sigma", "cvrdcnet"))
     _assert_never_hurts(maes["fitted"], pairs, "correlated")
-    for fused, _ in pairs:
+    for (fused, _), gain in zip(pairs, (0.8, 0.5), strict=True):
         fitted_x, white_x = maes["fitted"][fused]["mae"][0], maes["white"][fused]["mae"][0]
-        assert fitted_x < 0.5 * white_x, (fused, fitted_x, white_x)
+        assert fitted_x < gain * white_x, (fused, fitted_x, white_x)
 
 
 def test_doppler_lsq_with_correlated_errors_fuses_to_a_consistent_covariance():
