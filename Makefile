@@ -39,8 +39,9 @@ DURATION_SCALE ?= 1
 # The default simulated set (the paper's train/val/test sequences as ADC files) and its frame
 # HDF5 (validation frames fit the sources' noise models), then the training set: $(TRAIN_FRAMES)
 # frames of network input simulated straight into HDF5, one randomised simulator per sequence
-# (about 11 GB and 55 min on 2 cores for 20,000 + 2,000 frames). All reuse what exists; delete
-# the files (or pass --force to the commands) to regenerate. A stopped cube build continues.
+# (11.5 GB and 15 min on 2 cores for 20,000 + 2,000 frames, measured while the machine also ran
+# other work). All reuse what exists; delete the files (or pass --force to the commands) to
+# regenerate. A stopped cube build continues.
 data: $(STAMP)
 	$(PY) -m experiments.simulate --default-set --duration-scale $(DURATION_SCALE) --out $(SIM_DIR)
 	$(PY) -m experiments.build_dataset --root $(SIM_DIR) --out $(DATASET)
