@@ -403,6 +403,113 @@ def _filter_report(out: ekf.FilterOutputs) -> dict:
     }
 
 
+def _network_methods(seq, problem: FilterProblem, cfg: FuseConfig, noise: SourceNoise, sigma_map):
+    """Parameters and inputs of imu_only and the network's filter methods (`run_methods`)."""
+    inputs, base = problem.inputs, problem.params
+    fixed_r = base._replace(network_cov_weight=base.network_cov_weight * 0.0)
+    if cfg.robust:
+        fixed_r = fixed_r._replace(
+            noise_scale_min=jnp.minimum(fixed_r.noise_scale_min, FIXED_R_NOISE_SCALE_MIN)
+        )
+    params = {"imu_only": base, "cvrdcnet_ekf_vm": fixed_r, "cvrdcnet_ekf_vm_sigma": base}
+    runs = {name: inputs for name in params}
+    runs["imu_only"] = inputs._replace(radar_valid=np.zeros_like(np.asarray(inputs.radar_valid)))
+    # The network's correlated errors (fixed R: in filter_params); the map's output likewise.
+    inflation = source_inflation(seq, noise, cfg)[None]  # (1, 3, 3) over the frames
+    net_cov_in = jnp.asarray(inputs.radar_covariance)
+    runs["cvrdcnet_ekf_vm_sigma"] = inputs._replace(
+        radar_covariance=net_cov_in * jnp.asarray(inflation, net_cov_in.dtype)
+    )
+    if sigma_map is not None:
+        from .sigma_calibration import apply_map
+
+        params[CALIBRATED_METHOD] = base._replace(
+            network_cov_scale=base.network_cov_scale * 0.0 + 1.0
+        )
+        mapped = apply_map(sigma_map, jnp.asarray(inputs.radar_covariance, jnp.float32))
+        runs[CALIBRATED_METHOD] = inputs._replace(
+            radar_covariance=mapped * jnp.asarray(inflation, mapped.dtype)
+        )
+    return params, runs
+
+
+def _classical_method(seq, problem: FilterProblem, classical, cfg: FuseConfig, noise, net):
+    """`doppler_lsq_ekf`'s parameters, inputs and, from the data, the start it picks.
+
+    Returns (params, inputs, init, start source name). The start is Doppler LSQ's when it
+    claims the smaller credible sigma in the first second (`_start_sigma`), the network's
+    otherwise, widened to cover both (`_widen_start`).
+    """
+    base = problem.params
+    # the filter gets the white-noise equivalent of its correlated errors; the start's
+    # choice of source (_start_sigma) compares the per-frame claims
+    lsq_cov = classical[1] * source_inflation(seq, noise, cfg, "lsq")[None]
+    lsq_problem = filter_problem(seq, classical[0], lsq_cov, cfg, noise)
+    params = base._replace(network_cov_scale=base.network_cov_scale * 0.0 + 1.0)
+    init, start_source = problem.init, "cvrdcnet"
+    if cfg.init != "data":
+        return params, lsq_problem.inputs, init, "groundtruth"
+    t_radar = seq.radar_timestamps
+    net_sigma = _start_sigma(t_radar, net[0], net[1] * float(base.network_cov_scale))
+    if _start_sigma(t_radar, *classical) < net_sigma:
+        init, start_source = lsq_problem.init, "doppler_lsq"
+    return (
+        params,
+        lsq_problem.inputs,
+        _widen_start(init, problem.init, lsq_problem.init),
+        start_source,
+    )
+
+
+def _run_filters(seq, params: dict, runs: dict, init, cfg: FuseConfig, truth, reports) -> dict:
+    """Each filter method from the one start: its `MethodEstimate`; its report into `reports`."""
+    R_IR, p_IR = imu_radar_extrinsics(seq.calib)
+    run = ekf.jit_filter(update=cfg.update)
+    estimates: dict[str, MethodEstimate] = {}
+    for name, prm in params.items():
+        start = init
+        if cfg.robust and cfg.init == "data":
+            start = init._replace(source=ekf.source_from_data(prm, runs[name]))
+        out = jax.block_until_ready(run(prm, runs[name], start))
+        v = np.asarray(out.radar_velocity, np.float64)
+        c = np.asarray(out.radar_velocity_cov, np.float64)
+        pos, quat = _filter_trajectory(out, R_IR, p_IR)
+        rep = _filter_report(out)
+        rep["noise_scale_bounds"] = [float(prm.noise_scale_min), float(prm.noise_scale_max)]
+        if name != "imu_only" and (rep["frames_rejected"] or rep["frames_gated"]):
+            log.info(
+                "%s %s: of %d frames %d rejected (source distrusted), %d gated; axes distrusted "
+                "%s of the time",
+                seq.name,
+                name,
+                v.shape[0],
+                rep["frames_rejected"],
+                rep["frames_gated"],
+                ", ".join(f"{x:.0%}" for x in rep["axis_distrusted_fraction"]),
+            )
+        reports[name] = rep
+        estimates[name] = MethodEstimate(v, c, pos, quat, _nees(v, c, truth))
+    return estimates
+
+
+def _network_alone(seq, net_mean, net_cov, valid, ref: MethodEstimate, truth) -> MethodEstimate:
+    """The network's own estimate; its trajectory integrates its velocity with the attitude of
+    the `ekf_vm` filter `ref` (the network measures no attitude)."""
+    R_WR = Rotation.from_quat(ref.radar_quaternion_xyzw)
+    v_world = R_WR.apply(np.where(valid[:, None], net_mean, ref.velocity))
+    dt = np.diff(seq.radar_timestamps)
+    pos = np.concatenate(
+        [ref.radar_position[:1], ref.radar_position[:1] + np.cumsum(v_world[:-1] * dt[:, None], 0)]
+    )
+    return MethodEstimate(
+        np.where(valid[:, None], net_mean, np.nan),
+        net_cov,
+        pos,
+        ref.radar_quaternion_xyzw,
+        _nees(net_mean, net_cov, truth),
+    )
+
+
 def run_methods(
     seq: coloradar.Sequence,
     net_mean: np.ndarray,
@@ -429,100 +536,27 @@ def run_methods(
         sigma_map: the run's `sigma_calibration.SigmaMap`, to add `cvrdcnet_ekf_vm_sigma_cal`
             (the network's Sigma through the map, scale 1).
     """
-    R_IR, p_IR = imu_radar_extrinsics(seq.calib)
-    t_radar = seq.radar_timestamps
+    reports = {} if reports is None else reports
     problem = filter_problem(seq, net_mean, net_cov, cfg, noise)
-    valid, inputs, init, base = problem.valid, problem.inputs, problem.init, problem.params
-    fixed_r = base._replace(network_cov_weight=base.network_cov_weight * 0.0)
-    if cfg.robust:
-        fixed_r = fixed_r._replace(
-            noise_scale_min=jnp.minimum(fixed_r.noise_scale_min, FIXED_R_NOISE_SCALE_MIN)
-        )
-    params = {"imu_only": base, "cvrdcnet_ekf_vm": fixed_r, "cvrdcnet_ekf_vm_sigma": base}
-    runs = {name: inputs for name in params}
-    runs["imu_only"] = inputs._replace(radar_valid=np.zeros_like(np.asarray(inputs.radar_valid)))
-    # The network's correlated errors (fixed R: in filter_params); the map's output likewise.
-    inflation = source_inflation(seq, noise, cfg)[None]  # (1, 3, 3) over the frames
-    net_cov_in = jnp.asarray(inputs.radar_covariance)
-    runs["cvrdcnet_ekf_vm_sigma"] = inputs._replace(
-        radar_covariance=net_cov_in * jnp.asarray(inflation, net_cov_in.dtype)
-    )
-    if sigma_map is not None:
-        from .sigma_calibration import apply_map
-
-        params[CALIBRATED_METHOD] = base._replace(
-            network_cov_scale=base.network_cov_scale * 0.0 + 1.0
-        )
-        mapped = apply_map(sigma_map, jnp.asarray(inputs.radar_covariance, jnp.float32))
-        runs[CALIBRATED_METHOD] = inputs._replace(
-            radar_covariance=mapped * jnp.asarray(inflation, mapped.dtype)
-        )
+    params, runs = _network_methods(seq, problem, cfg, noise, sigma_map)
+    init = problem.init
     start_source = "groundtruth" if cfg.init == "groundtruth" else "cvrdcnet"
     if classical is not None:
         classical = (classical[0], noise.calibrate_lsq(classical[1]))
-        # the filter gets the white-noise equivalent of its correlated errors; the start's
-        # choice of source (_start_sigma) compares the per-frame claims
-        lsq_cov = classical[1] * source_inflation(seq, noise, cfg, "lsq")[None]
-        lsq_problem = filter_problem(seq, classical[0], lsq_cov, cfg, noise)
-        params["doppler_lsq_ekf"] = base._replace(
-            network_cov_scale=base.network_cov_scale * 0.0 + 1.0
+        lsq_params, lsq_inputs, init, start_source = _classical_method(
+            seq, problem, classical, cfg, noise, (net_mean, net_cov)
         )
-        runs["doppler_lsq_ekf"] = lsq_problem.inputs
-        scale = base.network_cov_scale
-        if cfg.init == "data" and _start_sigma(t_radar, *classical) < _start_sigma(
-            t_radar, net_mean, net_cov * float(scale)
-        ):
-            init = lsq_problem.init
-            start_source = "doppler_lsq"
-        if cfg.init == "data":
-            init = _widen_start(init, problem.init, lsq_problem.init)
-    if reports is not None:
-        reports["init_source"] = start_source
-        reports["init_velocity_std"] = float(np.sqrt(np.asarray(init.P)[3, 3]))
-    run = ekf.jit_filter(update=cfg.update)
-    out_est: dict[str, MethodEstimate] = {}
-    for name, prm in params.items():
-        start = init
-        if cfg.robust and cfg.init == "data":
-            start = init._replace(source=ekf.source_from_data(prm, runs[name]))
-        out = jax.block_until_ready(run(prm, runs[name], start))
-        v = np.asarray(out.radar_velocity, np.float64)
-        c = np.asarray(out.radar_velocity_cov, np.float64)
-        pos, quat = _filter_trajectory(out, R_IR, p_IR)
-        rep = _filter_report(out)
-        rep["noise_scale_bounds"] = [float(prm.noise_scale_min), float(prm.noise_scale_max)]
-        if name != "imu_only" and (rep["frames_rejected"] or rep["frames_gated"]):
-            log.info(
-                "%s %s: of %d frames %d rejected (source distrusted), %d gated; axes distrusted "
-                "%s of the time",
-                seq.name,
-                name,
-                v.shape[0],
-                rep["frames_rejected"],
-                rep["frames_gated"],
-                ", ".join(f"{x:.0%}" for x in rep["axis_distrusted_fraction"]),
-            )
-        if reports is not None:
-            reports[name] = rep
-        out_est[name] = MethodEstimate(v, c, pos, quat, _nees(v, c, truth))
-    # The network alone: its velocity integrated with the ekf_vm attitude (for the trajectory).
-    ref = out_est["cvrdcnet_ekf_vm"]
-    R_WR = Rotation.from_quat(ref.radar_quaternion_xyzw)
-    v_world = R_WR.apply(np.where(valid[:, None], net_mean, ref.velocity))
-    dt = np.diff(t_radar)
-    pos = np.concatenate(
-        [ref.radar_position[:1], ref.radar_position[:1] + np.cumsum(v_world[:-1] * dt[:, None], 0)]
-    )
-    out_est["cvrdcnet"] = MethodEstimate(
-        np.where(valid[:, None], net_mean, np.nan),
-        net_cov,
-        pos,
-        ref.radar_quaternion_xyzw,
-        _nees(net_mean, net_cov, truth),
+        params["doppler_lsq_ekf"], runs["doppler_lsq_ekf"] = lsq_params, lsq_inputs
+    reports["init_source"] = start_source
+    reports["init_velocity_std"] = float(np.sqrt(np.asarray(init.P)[3, 3]))
+    estimates = _run_filters(seq, params, runs, init, cfg, truth, reports)
+    estimates["cvrdcnet"] = _network_alone(
+        seq, net_mean, net_cov, problem.valid, estimates["cvrdcnet_ekf_vm"], truth
     )
     if classical is not None:
+        ref = estimates["cvrdcnet_ekf_vm"]
         mean, cov = classical
-        out_est["doppler_lsq"] = MethodEstimate(
+        estimates["doppler_lsq"] = MethodEstimate(
             mean,
             cov,
             ref.radar_position * np.nan,
@@ -531,7 +565,7 @@ def run_methods(
         )
     order = METHODS + ((CALIBRATED_METHOD,) if sigma_map is not None else ())
     order += CLASSICAL_METHODS if classical is not None else ()
-    return {m: out_est[m] for m in order}
+    return {m: estimates[m] for m in order}
 
 
 def pose_target(seq: coloradar.Sequence) -> np.ndarray:
