@@ -74,6 +74,13 @@ IMU_NOISE_MODES = ("data", "preset")
 #: The EKF fed the network's Sigma through the run's learned map (`egovel_jax.sigma_calibration`;
 #: only when the run has a `sigma_map.json`).
 CALIBRATED_METHOD = "cvrdcnet_ekf_vm_sigma_cal"
+#: Each fused method and its instantaneous input, for the fusion bound (`metrics.fusion_bound`).
+FUSED_INPUTS = {
+    "cvrdcnet_ekf_vm": "cvrdcnet",
+    "cvrdcnet_ekf_vm_sigma": "cvrdcnet",
+    CALIBRATED_METHOD: "cvrdcnet",
+    "doppler_lsq_ekf": "doppler_lsq",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -658,6 +665,8 @@ def fuse_sequence(
         # data, where the two are the same): the floor under every method's mae_poses.
         "pose_target": metrics.error_metrics(poses, truth),
     }
+    # each fused MAE against 1.1 x the better of its input and the IMU alone, + 0.02 m/s
+    summary["fusion_bound"] = metrics.fusion_bound(summary["methods"], FUSED_INPUTS)
     summary["init_source"] = reports.pop("init_source")
     summary["init_velocity_std"] = reports.pop("init_velocity_std")
     for name, rep in reports.items():

@@ -79,4 +79,27 @@ def format_table(summary: dict) -> str:
         )
     if poses:
         lines.append("MAEp: against the pose-derived target (10 Hz poses through the spline)")
+    if "fusion_bound" in summary:
+        lines.append(bound_line(summary["fusion_bound"]))
     return "\n".join(lines)
+
+
+def bound_misses(bound: dict, sequence: str | None = None) -> list[str]:
+    """The cases of `metrics.fusion_bound` that miss it, as "method axis: MAE > bound"."""
+    where = f"{sequence} " if sequence else ""
+    return [
+        f"{where}{name} {axis}: {mae:.3f} > {b:.3f}"
+        for name, m in bound["methods"].items()
+        for axis, mae, b, ok in zip("xyz", m["mae"], m["bound"], m["within"], strict=True)
+        if not ok
+    ]
+
+
+def bound_line(bound: dict, misses: list[str] | None = None) -> str:
+    """One line: how many fused method-axis cases are within the fusion bound, and the misses."""
+    misses = bound_misses(bound) if misses is None else misses
+    line = (
+        f"Within the fusion bound (1.1 x the better of input and IMU alone + 0.02 m/s): "
+        f"{bound['within']} of {bound['cases']} method-axis cases"
+    )
+    return line + (f"; misses: {'; '.join(misses)}" if misses else "")

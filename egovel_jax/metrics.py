@@ -153,3 +153,50 @@ def innovation_whiteness(innovation, innovation_cov, applied) -> dict:
     nu = y[use] / np.sqrt(np.diagonal(S[use], axis1=1, axis2=2))
     r1 = (nu[1:] * nu[:-1]).sum(0) / np.maximum((nu * nu).sum(0), np.finfo(np.float64).tiny)
     return {"lag1": r1.tolist(), "frames": n, "sigma": 1.0 / math.sqrt(n)}
+
+
+#: The fusion bound (docs/design.md §10): a fused MAE per axis may be at most
+#: BOUND_FACTOR x the better of its input's and the IMU alone's, + BOUND_MARGIN m/s.
+BOUND_FACTOR = 1.1
+BOUND_MARGIN = 0.02
+
+
+def fusion_bound(methods: dict, fused_inputs: dict, reference: str = "imu_only") -> dict:
+    """Whether each fused method is within the bound of the better of its two inputs.
+
+    bound_i = 1.1 min(MAE_input_i, MAE_reference_i) + 0.02 m/s per axis i, with the reference
+    the IMU alone from the same start: fusion must not end up worse than what it fuses. An
+    input with no scored frame (NaN MAE) leaves the other one; a fused NaN is a miss.
+
+    Args:
+        methods: {name: {"mae": [x, y, z], ...}} (`fusion.summarise`).
+        fused_inputs: {fused method: its instantaneous input}; pairs whose methods are absent
+            are skipped.
+        reference: the method every fused one must also beat.
+
+    Returns:
+        {"cases": n, "within": k, "methods": {fused: {"input", "mae", "bound", "within"}}}
+        (per-axis lists; `within` of bools).
+
+    Raises:
+        ValueError: `methods` has no `reference`.
+    """
+    if reference not in methods:
+        raise ValueError(f"methods: expected the reference {reference!r}, found {sorted(methods)}")
+    ref = np.asarray(methods[reference]["mae"], np.float64)
+    out, cases, within = {}, 0, 0
+    for fused, source in fused_inputs.items():
+        if fused not in methods or source not in methods:
+            continue
+        better = np.fmin(np.asarray(methods[source]["mae"], np.float64), ref)
+        bound = BOUND_FACTOR * better + BOUND_MARGIN
+        mae = np.asarray(methods[fused]["mae"], np.float64)
+        ok = np.isfinite(mae) & (mae <= bound)  # a NaN bound (no input scored) fails too
+        out[fused] = {
+            "input": source,
+            "mae": mae.tolist(),
+            "bound": bound.tolist(),
+            "within": ok.tolist(),
+        }
+        cases, within = cases + ok.size, within + int(ok.sum())
+    return {"cases": cases, "within": within, "methods": out}

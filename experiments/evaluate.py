@@ -27,6 +27,7 @@ import numpy as np
 from egovel_jax import metrics, plots
 from egovel_jax.coloradar.layout import PAPER_SPLITS
 from egovel_jax.fusion import FuseConfig, fuse_sequence
+from egovel_jax.fusion_outputs import bound_line, bound_misses
 
 from .common import (
     add_filter_arguments,
@@ -58,6 +59,16 @@ class EvaluateArgs:
 
 def _fmt(xs) -> list[str]:
     return [f"{x:.4f}" if x is not None and np.isfinite(x) else "n/a" for x in xs]
+
+
+def _bound_over_sequences(sequences: dict) -> dict:
+    """The fusion bound's cases summed over the sequences, with every miss named."""
+    bounds = {name: s["fusion_bound"] for name, s in sequences.items()}
+    return {
+        "cases": sum(b["cases"] for b in bounds.values()),
+        "within": sum(b["within"] for b in bounds.values()),
+        "misses": [m for name, b in bounds.items() for m in bound_misses(b, name)],
+    }
 
 
 def run(args: EvaluateArgs) -> dict:
@@ -97,6 +108,7 @@ def run(args: EvaluateArgs) -> dict:
             args.out / res.sequence / "calibration.png",
             f"{res.sequence}: calibration",
         )
+    summary["fusion_bound"] = _bound_over_sequences(summary["sequences"])
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     with open(args.out / "table.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -177,6 +189,8 @@ def run(args: EvaluateArgs) -> dict:
                 + " | ".join(_fmt(PAPER_MAE[r["sequence"]]) * 2)
                 + " | | | | |"
             )
+    bound = summary["fusion_bound"]
+    md += ["", bound_line(bound, bound["misses"]) + "."]
     (args.out / "table.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return summary

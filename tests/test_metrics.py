@@ -73,3 +73,24 @@ def test_innovation_whiteness_recovers_the_ar1_coefficient(rng):
     assert few == {"lag1": None, "frames": 2, "sigma": None}
     with pytest.raises(ValueError, match="innovation_cov"):
         metrics.innovation_whiteness(y, S[:, :2], applied)
+
+
+def test_fusion_bound_by_hand():
+    """bound = 1.1 min(input, imu) + 0.02 per axis; a NaN input leaves the IMU, a NaN fused MAE
+    misses, and a pair whose methods did not run is skipped."""
+    methods = {
+        "imu_only": {"mae": [1.0, 0.05, 2.0]},
+        "net": {"mae": [0.3, 0.2, np.nan]},
+        "fused": {"mae": [0.35, 0.08, 2.2]},
+        "bad": {"mae": [np.nan, 0.0, 0.0]},
+    }
+    pairs = {"fused": "net", "bad": "net", "absent": "net"}
+    out = metrics.fusion_bound(methods, pairs)
+    fused = out["methods"]["fused"]
+    np.testing.assert_allclose(fused["bound"], [0.35, 0.075, 2.22])
+    assert fused["within"] == [True, False, True] and fused["input"] == "net"
+    assert out["methods"]["bad"]["within"] == [False, True, True]
+    assert "absent" not in out["methods"]
+    assert (out["cases"], out["within"]) == (6, 4)
+    with pytest.raises(ValueError, match="imu_only"):
+        metrics.fusion_bound({"net": methods["net"]}, pairs)

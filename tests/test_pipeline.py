@@ -208,12 +208,34 @@ def test_fusion_never_hurts(pipeline):
     first second cannot yet have converged; the network methods are checked on 24 s runs in
     test_fusion_matrix.py.
     """
-    summary, _, _ = pipeline
+    summary, out, _ = pipeline
     m = summary["sequences"]["outdoors_run0"]["methods"]
     imu = np.asarray(m["imu_only"]["mae"])
     for fused, source in (("doppler_lsq_ekf", "doppler_lsq"),):
         bound = 1.1 * np.minimum(np.asarray(m[source]["mae"]), imu) + 0.02
         assert np.all(np.asarray(m[fused]["mae"]) <= bound), (fused, m[fused]["mae"], bound)
+
+
+def test_the_fusion_bound_is_reported_as_recomputed_here(pipeline):
+    """fuse.json, summary.json and table.md report the bound of every fused method (four here:
+    the run has a sigma map and the classical methods ran), and it agrees with a recomputation."""
+    summary, out, _ = pipeline
+    seq = summary["sequences"]["outdoors_run0"]
+    m, reported = seq["methods"], seq["fusion_bound"]
+    imu = np.asarray(m["imu_only"]["mae"])
+    inputs = {"doppler_lsq_ekf": "doppler_lsq"} | {f: "cvrdcnet" for f in ALL if "_ekf_vm" in f}
+    within = 0
+    for fused, source in inputs.items():
+        bound = 1.1 * np.minimum(np.asarray(m[source]["mae"]), imu) + 0.02
+        ok = np.asarray(m[fused]["mae"]) <= bound
+        np.testing.assert_allclose(reported["methods"][fused]["bound"], bound)
+        assert reported["methods"][fused]["within"] == ok.tolist()
+        within += int(ok.sum())
+    assert (reported["cases"], reported["within"]) == (12, within)
+    total = summary["fusion_bound"]
+    assert (total["cases"], total["within"], len(total["misses"])) == (12, within, 12 - within)
+    assert json.loads((out / "outdoors_run0" / "fuse.json").read_text())["fusion_bound"] == reported
+    assert f"{within} of 12 method-axis cases" in (out / "table.md").read_text()
 
 
 def test_sigma_map_is_stored_with_the_run_and_fused(pipeline):
