@@ -218,9 +218,10 @@ CONFIGS: dict[str, RunConfig] = {
     # distribution-preserving), checkpoints picked on validation MAE, the step decayed by a
     # cosine over the run (docs/training.md: at equal epochs the validation MAE fell from
     # 0.68 / 0.11 / 0.13 to 0.51 / 0.10 / 0.11 m/s). Sized for the 20,000-frame
-    # cube set (`make data`): an epoch is 625 steps, 13-18 min on 2 cores (10,000-frame epochs
-    # took 374-552 s), so five epochs keep `make train` near its 90 min budget; they are as
-    # many steps as the ten over 10,000 frames of docs/training.md.
+    # cube set (`make data`): an epoch is 625 steps, 814-841 s on 2 cores to itself, and
+    # `make train` took 78.5 min with two of its five epochs sharing the machine (runs/cpu20k,
+    # docs/training.md), inside its 90 min budget; as many steps as the ten over 10,000
+    # frames there.
     "cpu": RunConfig(
         "cpu",
         CPU,
