@@ -62,16 +62,17 @@ def write_tum(path: Path, t, p, q):
 def format_table(summary: dict) -> str:
     """The per-method MSE/MAE table printed by `experiments.fuse`."""
     poses = all("mae_poses" in m for m in summary["methods"].values())
+    width = max(24, *(len(name) for name in summary["methods"]))
     lines = [
         f"{summary['sequence']} ({summary['source']}, target from {summary['target_source']},"
         f" {summary['frames_scored']} frames)",
-        f"{'method':24s} {'MSE x':>8s} {'MSE y':>8s} {'MSE z':>8s} "
+        f"{'method':{width}s} {'MSE x':>8s} {'MSE y':>8s} {'MSE z':>8s} "
         f"{'MAE x':>8s} {'MAE y':>8s} {'MAE z':>8s}"
         + (f" {'MAEp x':>8s} {'MAEp y':>8s} {'MAEp z':>8s}" if poses else ""),
     ]
     for name, m in summary["methods"].items():
         lines.append(
-            f"{name:24s} "
+            f"{name:{width}s} "
             + " ".join(f"{v:8.4f}" for v in m["mse"])
             + " "
             + " ".join(f"{v:8.4f}" for v in m["mae"])
