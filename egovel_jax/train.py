@@ -215,6 +215,10 @@ def plot_learning_curve(history: list[dict], path: str | Path) -> None:
     fig, (ax_loss, ax_mae) = plt.subplots(1, 2, figsize=(10, 4))
     ax_loss.plot(epochs, [r["train_loss"] for r in history], label="train")
     ax_loss.plot(epochs, [r["val_loss"] for r in history], label="validation")
+    warm = [r["epoch"] for r in history if r.get("train_objective") == "mean_warmup"]
+    if warm:  # another loss there: the train curve jumps where it ends
+        ax_loss.axvspan(min(warm) - 0.5, max(warm) + 0.5, color="0.9",
+                        label="mean warm-up (another train loss)")  # fmt: skip
     best = [r["epoch"] for r in history if r.get("best")]
     if best:
         ax_loss.axvline(best[-1], color="gray", ls=":", label=f"best (epoch {best[-1]})")
@@ -527,6 +531,12 @@ def _selection_value(selection: str, val: EvalResult, baseline_mae: list | None)
     return float(np.sum(np.asarray(val.mae) / np.maximum(baseline_mae, 1e-9)))
 
 
+def train_objective(tc, epoch: int) -> str:
+    """The loss epoch `epoch` trains on: "mean_warmup" for the first `mean_warmup_epochs`,
+    then `tc.loss`."""
+    return "mean_warmup" if epoch <= tc.mean_warmup_epochs else tc.loss
+
+
 def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int):
     """Train one epoch, validate, update early stopping, checkpoint and report."""
     tc = run.config.train
@@ -544,6 +554,8 @@ def _run_epoch(run: _Run, store, state: TrainState, done: _Progress, epoch: int)
         "epoch": epoch,
         "step": int(state.step),
         "train_loss": train_loss,
+        # the warm-up's loss is another function: its train_loss is not comparable to later ones
+        "train_objective": train_objective(tc, epoch),
         "val_loss": val.loss,
         "val_nll": val.nll,
         "val_mae": val.mae.tolist(),

@@ -243,6 +243,13 @@ def test_mean_predictor_baseline_by_hand():
     assert T.mean_predictor_mae(object()) is None
 
 
+def test_each_epoch_records_the_loss_it_trained_on():
+    """The mean warm-up's epochs train on another loss than the later ones."""
+    tc = dataclasses.replace(TINY.train, mean_warmup_epochs=2, loss="beta_nll")
+    objectives = [T.train_objective(tc, e) for e in (1, 2, 3, 4)]
+    assert objectives == ["mean_warmup", "mean_warmup", "beta_nll", "beta_nll"]
+
+
 def test_train_writes_metrics_curve_and_checkpoints(uninterrupted, source):
     r = uninterrupted
     assert r.epochs_completed == 4 and len(r.history) == 4
@@ -254,6 +261,7 @@ def test_train_writes_metrics_curve_and_checkpoints(uninterrupted, source):
     baseline = T.mean_predictor_mae(source)
     assert len(baseline) == 3 and all(x["val_mae_mean_predictor"] == baseline for x in records)
     assert [x["step"] for x in records] == [3, 6, 9, 12]  # 24 frames / batch 8
+    assert [x["train_objective"] for x in records] == [TINY.train.loss] * 4
     png = (r.run_dir / T.CURVE_FILE).read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     best = min(range(4), key=lambda i: records[i]["val_loss"]) + 1
