@@ -388,7 +388,7 @@ def _widen_start(init: ekf.FilterInit, a: ekf.FilterInit, b: ekf.FilterInit) -> 
     return init._replace(P=jnp.asarray(P, dtype=init.P.dtype))
 
 
-def _filter_report(out: ekf.FilterOutputs) -> dict:
+def _filter_report(out: ekf.FilterOutputs, params: FilterParams) -> dict:
     """How the filter treated a method's source (reported in fuse.json)."""
     healthy = np.asarray(out.radar_source.healthy)
     return {
@@ -400,6 +400,7 @@ def _filter_report(out: ekf.FilterOutputs) -> dict:
         if healthy.size
         else [0.0, 0.0, 0.0],
         "noise_scale_final": [float(x) for x in np.asarray(out.final.source.noise_scale)],
+        "noise_scale_bounds": [float(params.noise_scale_min), float(params.noise_scale_max)],
         "mean_nis": float(np.asarray(out.radar_nis)[np.asarray(out.radar_applied)].mean())
         if np.asarray(out.radar_applied).any()
         else None,
@@ -481,8 +482,7 @@ def _run_filters(seq, params: dict, runs: dict, init, cfg: FuseConfig, truth, re
         v = np.asarray(out.radar_velocity, np.float64)
         c = np.asarray(out.radar_velocity_cov, np.float64)
         pos, quat = _filter_trajectory(out, R_IR, p_IR)
-        rep = _filter_report(out)
-        rep["noise_scale_bounds"] = [float(prm.noise_scale_min), float(prm.noise_scale_max)]
+        rep = _filter_report(out, prm)
         if name != "imu_only" and (rep["frames_rejected"] or rep["frames_gated"]):
             log.info(
                 "%s %s: of %d frames %d rejected (source distrusted), %d gated; axes distrusted "

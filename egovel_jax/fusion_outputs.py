@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .metrics import BOUND_FACTOR, BOUND_MARGIN
+
 if TYPE_CHECKING:
     from .fusion import FuseResult
 
@@ -100,7 +102,8 @@ def bound_line(bound: dict, misses: list[str] | None = None) -> str:
     """One line: how many fused method-axis cases are within the fusion bound, and the misses."""
     misses = bound_misses(bound) if misses is None else misses
     line = (
-        f"Within the fusion bound (1.1 x the better of input and IMU alone + 0.02 m/s): "
+        f"Within the fusion bound ({BOUND_FACTOR} x the better of input and IMU alone + "
+        f"{BOUND_MARGIN} m/s): "
         f"{bound['within']} of {bound['cases']} method-axis cases"
     )
     return line + (f"; misses: {'; '.join(misses)}" if misses else "")

@@ -483,7 +483,7 @@ def train_epoch(run: _Run, state: TrainState, epoch: int) -> tuple[TrainState, f
     """One pass over the shuffled training split; returns the state and the frame-weighted
     mean training loss (raises FloatingPointError when it is not finite)."""
     tc = run.config.train
-    statics = train_step_args(tc, mean_warmup=epoch <= tc.mean_warmup_epochs,
+    statics = train_step_args(tc, mean_warmup=train_objective(tc, epoch) == "mean_warmup",
                               steps_per_epoch=run.steps_per_epoch)  # fmt: skip
     steps = run.steps_per_epoch
     bar = tqdm(total=steps, desc=f"epoch {epoch}/{tc.epochs}", disable=not run.progress,
