@@ -56,7 +56,15 @@ FORMAT = "egovel_jax cube dataset"
 FORMAT_VERSION = 1
 #: The Coloradar runs whose places the training and validation sequences are drawn from; each
 #: plan entry uses one with its own world and run seed (never the test runs' seed 0 worlds).
-TRAIN_RUNS = ("outdoors_run1", "longboard_run0", "edgar_army_run0", "ec_hallways_run0")
+#: Two of the five training places are rides: about 40 % of the frames, the longboard share of
+#: the paper's training runs (5 of its 16, and the longest).
+TRAIN_RUNS = (
+    "outdoors_run1",
+    "longboard_run0",
+    "edgar_army_run0",
+    "longboard_run1",
+    "ec_hallways_run0",
+)
 VAL_RUNS = ("outdoors_run7", "longboard_run7", "edgar_army_run3", "ec_hallways_run2")
 
 
@@ -76,7 +84,10 @@ def randomised_config(rng: np.random.Generator, duration: float, seed: int):
     ADC level log-uniform on [0.2, 5] (up to 47x clips; 5x does not), thermal noise 4-16
     counts, reference SNR 32-44 dB, azimuth/elevation pattern exponents 0.5-2 / 1.5-5, static
     scene density 0.4-1.6, multipath on in 80 % of sequences, IMU grade tactical or consumer,
-    any of the four IMU mountings.
+    any of the four IMU mountings, and the platform's speed range scaled log-uniformly by
+    0.8-1.3 (walks 0.56-2.2 m/s, rides 2.2-8.1 m/s). The speed scale keeps the test runs' speeds
+    (rides up to 6.2 m/s) inside the training support, where the network does not regress
+    towards the mean; beyond 6.1 m/s a ride's Doppler aliases twice (+-2.03 m/s unambiguous).
     """
     from .sim import SimConfig
     from .sim.calib import IMU_MOUNTINGS
@@ -97,6 +108,7 @@ def randomised_config(rng: np.random.Generator, duration: float, seed: int):
         multipath=bool(rng.uniform() < 0.8),
         imu_grade=str(rng.choice(["tactical", "consumer"])),
         imu_mounting=str(rng.choice(sorted(IMU_MOUNTINGS))),
+        speed_scale=float(np.exp(rng.uniform(np.log(0.8), np.log(1.3)))),
     )
 
 

@@ -61,6 +61,9 @@ class SimConfig(NamedTuple):
         imu_mounting: the IMU's rotation in the base frame (`calib.IMU_MOUNTINGS`: "default",
             "upside_down", "rotated", "upright"), written to `calib/transforms/base_to_imu.txt`.
         scene_density: scales the number of static scatterers (`scene.scale_density`).
+        speed_scale: scales the platform's speed range (`trajectory.WALK` 0.7-1.7 m/s,
+            `trajectory.RIDE` 2.8-6.2 m/s); the gait follows the speed. Recorded in the metadata
+            only where it is not 1, so sequences written before it existed are still reused.
         element_patterns: each antenna element's own pattern (`calib.element_patterns`): an
             angle-dependent calibration residual, zero on boresight, 2.1-2.8 degrees rms per
             virtual element at 45-60 degrees.
@@ -102,6 +105,7 @@ class SimConfig(NamedTuple):
     adc_scale: float = 1.0
     imu_mounting: str = "default"
     scene_density: float = 1.0
+    speed_scale: float = 1.0
     element_patterns: bool = True
     near_field: bool = True
     extrinsic_error: bool = False
@@ -163,4 +167,6 @@ class SimConfig(NamedTuple):
         d = self._asdict()
         d["radar"] = self.radar._asdict()
         d["conventions"] = self.conventions.to_dict()
+        if self.speed_scale == 1.0:
+            del d["speed_scale"]  # added after version 3's sequences were written: same output
         return d

@@ -197,6 +197,15 @@ class SequenceSimulator:
         d = config.duration
         model = PLACE_MODELS[self.place]
         profile = RIDE if model.motion == "ride" else WALK
+        if config.speed_scale != 1.0:
+            if not (np.isfinite(config.speed_scale) and config.speed_scale > 0):
+                raise ValueError(
+                    f"speed_scale: expected a finite value > 0, found {config.speed_scale}"
+                )
+            lo, hi = profile.speed_range
+            profile = profile._replace(
+                speed_range=(lo * config.speed_scale, hi * config.speed_scale)
+            )
         self.route = place_route(self.place, seed)
         rng_run = self._rng(1)
         t_start, t_end = -1.5, d + 1.5
@@ -254,7 +263,7 @@ class SequenceSimulator:
         if config.imu_scale_misalignment:
             extra |= SCALE_MISALIGNMENT.get(config.imu_grade, {})  # (unknown: grade raises)
         if config.imu_impulses:
-            extra |= PAVING_JOINTS if profile is RIDE else HEEL_STRIKES
+            extra |= PAVING_JOINTS if model.motion == "ride" else HEEL_STRIKES
         graded = ImuNoise.grade(config.imu_grade, **extra)
         self.imu_noise = graded if config.imu_noise else ImuNoise.off()
 
