@@ -274,6 +274,13 @@ def _compare(out, ref, rtol, atol_state, atol_cov):
     np.testing.assert_allclose(
         out.radar_velocity_cov, ref.radar_velocity_cov, rtol=rtol, atol=atol_cov
     )
+    applied = np.asarray(ref.radar_applied)
+    np.testing.assert_allclose(
+        np.asarray(out.radar_measurement_cov)[applied],
+        ref.radar_measurement_cov[applied],
+        rtol=rtol,
+        atol=atol_cov,
+    )
     np.testing.assert_allclose(out.radar_nis, ref.radar_nis, rtol=rtol, atol=100 * atol_state)
     np.testing.assert_allclose(out.log_likelihood, ref.log_likelihood, rtol=rtol)
 

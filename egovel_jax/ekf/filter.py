@@ -187,6 +187,8 @@ class FilterOutputs(NamedTuple):
         radar_innovation: (N, 3) z - h(x^-) (0 for invalid frames).
         radar_innovation_cov: (N, 3, 3) S = H P^- H^T + R_k (unscented: P_zz + R_k), with R_k
             as the update used it (noise scale, robust weight and distrusted axes applied).
+        radar_measurement_cov: (N, 3, 3) that R_k. Per axis, 1 - R_ii / S_ii is the share
+            of the innovation the update takes (its scalar gain).
         radar_nis: (N,) normalised innovation squared y^T S^-1 y (0 for invalid frames).
         radar_applied, radar_gated, radar_invalid, radar_rejected: (N,) bool; exactly one is
             True per frame (rejected: valid, not gated, but its source is distrusted).
@@ -209,6 +211,7 @@ class FilterOutputs(NamedTuple):
     radar_predicted: Array
     radar_innovation: Array
     radar_innovation_cov: Array
+    radar_measurement_cov: Array
     radar_nis: Array
     radar_applied: Array
     radar_gated: Array
@@ -534,6 +537,7 @@ def _outputs(inputs: FilterInputs, init: FilterInit, slots, intervals, final) ->
         radar_predicted=info.predicted,
         radar_innovation=info.innovation,
         radar_innovation_cov=info.innovation_cov,
+        radar_measurement_cov=info.measurement_cov,
         radar_nis=info.nis,
         radar_applied=info.applied,
         radar_gated=info.gated,

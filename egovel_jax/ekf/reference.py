@@ -159,6 +159,7 @@ _RADAR_FIELDS = {  # name -> (shape after the frame axis, dtype, fill)
     "predicted": ((3,), np.float64, 0.0),
     "innovation": ((3,), np.float64, 0.0),
     "innovation_cov": ((3, 3), np.float64, 0.0),
+    "measurement_cov": ((3, 3), np.float64, 0.0),
     "nis": ((), np.float64, 0.0),
     "applied": ((), bool, False),
     "gated": ((), bool, False),
@@ -392,6 +393,7 @@ class _ReferenceFilter:
         r["rejected"][j], r["weight"][j] = use and not any(usable), weight
         self.src_trace.append(self.source_now())
         r["predicted"][j], r["innovation"][j], r["innovation_cov"][j] = zhat, y, S
+        r["measurement_cov"][j] = Rk
         r["nis"][j], r["applied"][j], r["gated"][j], r["invalid"][j] = (
             nis,
             applied,
@@ -427,6 +429,7 @@ class _ReferenceFilter:
             radar_predicted=r["predicted"],
             radar_innovation=r["innovation"],
             radar_innovation_cov=r["innovation_cov"],
+            radar_measurement_cov=r["measurement_cov"],
             radar_nis=r["nis"],
             radar_applied=r["applied"],
             radar_gated=r["gated"],

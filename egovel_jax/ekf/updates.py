@@ -215,6 +215,7 @@ class UpdateInfo(NamedTuple):
     predicted: Array
     innovation: Array
     innovation_cov: Array
+    measurement_cov: Array
     nis: Array
     applied: Array
     gated: Array
@@ -289,6 +290,7 @@ def radar_update(
         predicted=prior.predicted,
         innovation=y,
         innovation_cov=S,
+        measurement_cov=R,
         nis=nis,
         applied=applied,
         gated=gated,
