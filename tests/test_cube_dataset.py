@@ -34,6 +34,10 @@ def test_plan_randomises_each_sequence_and_keeps_test_worlds_out():
     assert len({p.config.seed for p in plan}) == len(plan) and min(p.config.seed for p in plan) > 0
     assert {p.name for p in plan} <= set(cd.TRAIN_RUNS) | set(cd.VAL_RUNS)
     assert len({p.config.imu_mounting for p in plan}) > 1
+    speeds = [p.config.speed_scale for p in plan]
+    assert min(speeds) >= 0.8 and max(speeds) <= 1.3 and len(set(speeds)) == len(plan)
+    train = [p for p in plan if p.split == "train"]
+    assert sum(p.name.startswith("longboard") for p in train) == 0.4 * len(train)
 
 
 def test_stored_cubes_are_the_frame_normalised_network_input(built):
