@@ -67,6 +67,10 @@ def test_robust_filter_matches_the_reference(seq, x64):
     np.testing.assert_allclose(out.radar_source.noise_scale, ref.radar_source.noise_scale, 1e-7)
     np.testing.assert_allclose(out.radar_source.nis_average, ref.radar_source.nis_average, 1e-7)
     np.testing.assert_allclose(out.radar_robust_weight, ref.radar_robust_weight, rtol=1e-7)
+    applied = ref.radar_applied  # R as used: noise scale, Huber weight, distrusted axes
+    np.testing.assert_allclose(
+        np.asarray(out.radar_measurement_cov)[applied], ref.radar_measurement_cov[applied], 1e-7
+    )
     np.testing.assert_allclose(out.radar_nis, ref.radar_nis, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(out.radar_state.v_W, ref.radar_state.v_W, atol=1e-8)
     np.testing.assert_allclose(out.log_likelihood, ref.log_likelihood, rtol=1e-9)
