@@ -220,8 +220,8 @@ CONFIGS: dict[str, RunConfig] = {
     # 0.68 / 0.11 / 0.13 to 0.51 / 0.10 / 0.11 m/s). Sized for the 20,000-frame
     # cube set (`make data`): an epoch is 625 steps, 814-841 s on 2 cores to itself, and
     # `make train` took 78.5 min with two of its five epochs sharing the machine (runs/cpu20k,
-    # docs/training.md), inside its 90 min budget; as many steps as the ten over 10,000
-    # frames there.
+    # docs/training.md) and 85 min with half of it shared (runs/cpu20k_speed), inside its 90
+    # min budget; as many steps as the ten over 10,000 frames there.
     "cpu": RunConfig(
         "cpu",
         CPU,
