@@ -69,10 +69,10 @@ fuse: $(STAMP)
 evaluate: $(STAMP)
 	EGOVEL_SIM_DATA=$(SIM_DIR) $(PY) -m experiments.evaluate --checkpoint $(RUN_DIR) --out $(OUT)
 
-# The whole chain at a newcomer's size, in its own folders (8.3-8.5 min and about 5 GB on 2 cores,
+# The whole chain at a newcomer's size, in its own folders (9.3 min and about 5 GB on 2 cores,
 # after the setup): the default set at 15 % of its lengths, 1,600 + 200 training cubes in 10 s
 # sequences, five epochs of the CPU model (its validation MAE beats predicting the training
-# mean in x, y and z, in y and z by 1 mm/s), then outdoor0 fused and its table printed. It
+# mean in x, y and z, in y and z by 4-7 mm/s), then outdoor0 fused and its table printed. It
 # shows the pipeline working, not the accuracy: that needs `make data` and `make train`.
 DEMO_DIR ?= data/demo
 DEMO_RUN ?= runs/demo
