@@ -197,15 +197,12 @@ class SequenceSimulator:
         d = config.duration
         model = PLACE_MODELS[self.place]
         profile = RIDE if model.motion == "ride" else WALK
-        if config.speed_scale != 1.0:
-            if not (np.isfinite(config.speed_scale) and config.speed_scale > 0):
-                raise ValueError(
-                    f"speed_scale: expected a finite value > 0, found {config.speed_scale}"
-                )
-            lo, hi = profile.speed_range
-            profile = profile._replace(
-                speed_range=(lo * config.speed_scale, hi * config.speed_scale)
+        if not (np.isfinite(config.speed_scale) and config.speed_scale > 0):
+            raise ValueError(
+                f"speed_scale: expected a finite value > 0, found {config.speed_scale}"
             )
+        lo, hi = profile.speed_range  # x 1.0 is exact: the default's speeds are unchanged
+        profile = profile._replace(speed_range=(lo * config.speed_scale, hi * config.speed_scale))
         self.route = place_route(self.place, seed)
         rng_run = self._rng(1)
         t_start, t_end = -1.5, d + 1.5
