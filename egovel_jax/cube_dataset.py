@@ -156,6 +156,7 @@ def _simulate_part(job) -> tuple[int, int]:
     if part.exists():
         with h5py.File(part, "r") as f:
             if f.attrs.get("complete", False):
+                _check_part_cube(part, f, cube_config)
                 return index, int(f["velocity"].shape[0])
     from .nn.complex_ops import frame_normalise
     from .radar import make_cube_fn
@@ -184,9 +185,22 @@ def _simulate_part(job) -> tuple[int, int]:
         f["velocity"] = truth.velocity_sensor.astype(np.float32)
         f["timestamp"] = sim.t0 + sim.radar_times
         f.attrs["config"] = json.dumps(entry.config.flags())
+        f.attrs["cube_config"] = json.dumps(dataclasses.asdict(cube_config))
         f.attrs["complete"] = True
     os.replace(tmp, part)
     return index, n
+
+
+def _check_part_cube(part: Path, f: h5py.File, cube_config: CubeConfig) -> None:
+    """A finished part is reused only for the input it holds (parts written before the
+    attribute existed hold `CubeConfig.cpu()`'s)."""
+    stored = f.attrs.get("cube_config")
+    held = CubeConfig.cpu() if stored is None else CubeConfig(**json.loads(stored))
+    if held != cube_config:
+        raise DatasetError(
+            f"{part}: a finished part of another input ({held}); this build makes "
+            f"{cube_config}. Build into another --out, or delete {part.parent} to start over"
+        )
 
 
 def _interleaved(jobs: list) -> list:
@@ -340,8 +354,11 @@ def _check_free_space(out_path: Path, plan, cube_config: CubeConfig) -> None:
     from .sim import SequenceSimulator
 
     frames = sum(SequenceSimulator.frame_count(p.config) for p in plan)
-    # 32 x 4 channels x 16 x 64 for the CPU input: estimate from its shape.
-    cells = 128 * 16 * 64 if cube_config == CubeConfig.cpu() else 256 * 16 * 192
+    # cells per cube on the cascade (256 samples, 16 loops, 192 channels): 32 x 4 channels x
+    # 16 x 64 for the CPU input
+    c = cube_config
+    channels = (c.range_bins or 256) // c.range_decimation * c.beam_groups
+    cells = channels * 16 * (c.azimuth_beams if c.angle_mode == "beams" else c.angle_bins or 192)
     need = 2 * frames * cells * 4  # parts + the assembled file, float16 pairs
     free = shutil.disk_usage(out_path.parent if out_path.parent.exists() else Path.cwd()).free
     if need > free:
@@ -355,6 +372,7 @@ def _assemble(out_path: Path, plan, parts: list[Path], cube_config, progress: bo
     counts = []
     for p in parts:
         with h5py.File(p, "r") as f:
+            _check_part_cube(p, f, cube_config)
             counts.append(int(f["velocity"].shape[0]))
     offsets = np.concatenate([[0], np.cumsum(counts)])
     tmp = out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp")

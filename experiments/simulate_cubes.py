@@ -4,6 +4,8 @@ Thin CLI over `egovel_jax.cube_dataset`: `--train-frames` (default 20,000, the p
 and `--val-frames` frames in sequences of `--duration` s, each with its own randomised simulator
 (ADC level, noise floor, SNR, antenna pattern, scene density, multipath, calibration, IMU grade
 and mounting). A killed run keeps its finished sequences; run it again to continue.
+`--set cube.FIELD=VALUE ...` changes the stored input from `CubeConfig.cpu()` (e.g.
+`--set cube.alias_hypotheses=-1,-2`); train on it with the same `--set`.
 """
 
 from __future__ import annotations
@@ -26,6 +28,18 @@ class SimulateCubesArgs:
     force: bool = False
     progress: bool = True
     assemble_finished: bool = False
+    cube_overrides: tuple[tuple[str, object], ...] = ()
+
+    def cube_config(self):
+        """`CubeConfig.cpu()` with the `--set cube.*` fields replaced."""
+        from egovel_jax.overrides import OverrideError
+        from egovel_jax.radar import CubeConfig
+
+        fields = {key.partition(".")[2]: value for key, value in self.cube_overrides}
+        try:
+            return dataclasses.replace(CubeConfig.cpu(), **fields)
+        except (TypeError, ValueError) as e:
+            raise OverrideError(f"--set {fields}: {e}") from None
 
 
 def parse_args(argv: list[str] | None = None) -> SimulateCubesArgs:
@@ -44,13 +58,37 @@ def parse_args(argv: list[str] | None = None) -> SimulateCubesArgs:
         help="write --out from the sequences finished so far (a stopped or running build's "
         "parts; they are kept, so the build can go on)",
     )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="+",
+        default=[],
+        metavar="cube.FIELD=VALUE",
+        help="override fields of the stored input, CubeConfig.cpu() (e.g. --set "
+        "cube.alias_hypotheses=-1,-2); only the cube section",
+    )
     a = p.parse_args(argv)
+    from egovel_jax.overrides import OverrideError, parse_overrides
+
+    try:
+        overrides = parse_overrides(a.overrides)
+    except OverrideError as e:
+        p.error(str(e))
+    other = [k for k in overrides if not k.startswith("cube.")]
+    if other:
+        p.error(f"--set: only cube.FIELD overrides apply to a cube set, found {', '.join(other)}")
     if a.train_frames < 1 or a.val_frames < 0:
         p.error(f"--train-frames >= 1 and --val-frames >= 0, got {a.train_frames}, {a.val_frames}")
     if not a.duration > 0:
         p.error(f"--duration must be > 0 s, got {a.duration}")
-    return SimulateCubesArgs(a.out, a.train_frames, a.val_frames, a.duration, a.seed, a.workers,
-                             a.force, a.progress, a.assemble_finished)  # fmt: skip
+    args = SimulateCubesArgs(a.out, a.train_frames, a.val_frames, a.duration, a.seed, a.workers,
+                             a.force, a.progress, a.assemble_finished,
+                             tuple(overrides.items()))  # fmt: skip
+    try:
+        args.cube_config()
+    except OverrideError as e:
+        p.error(str(e))
+    return args
 
 
 def run(args: SimulateCubesArgs) -> None:
@@ -58,14 +96,21 @@ def run(args: SimulateCubesArgs) -> None:
 
     plan = training_plan(args.train_frames, args.val_frames, args.duration, args.seed)
     if args.assemble_finished:
-        path = assemble_finished(args.out, plan, progress=args.progress)
+        path = assemble_finished(
+            args.out, plan, cube_config=args.cube_config(), progress=args.progress
+        )
         print(f"{path}: the finished sequences, {path.stat().st_size / 1e9:.2f} GB")
         return
     if args.out.exists() and not args.force:
         print(f"{args.out}: exists, reused (pass --force to rebuild)")
         return
     path = simulate_cube_dataset(
-        args.out, plan, workers=args.workers, overwrite=args.force, progress=args.progress
+        args.out,
+        plan,
+        cube_config=args.cube_config(),
+        workers=args.workers,
+        overwrite=args.force,
+        progress=args.progress,
     )
     print(f"{path}: {len(plan)} sequences, {path.stat().st_size / 1e9:.2f} GB")
 

@@ -118,3 +118,37 @@ def test_bad_files_are_refused_with_the_path(tmp_path, built):
     assert cd.is_cube_dataset(built[0]) and not cd.is_cube_dataset(junk)
     with pytest.raises(FileExistsError, match="already exists"):
         cd.simulate_cube_dataset(built[0], tiny_plan(), workers=1, progress=False)
+
+
+def test_a_set_with_alias_rows_and_parts_of_another_input(tmp_path, monkeypatch):
+    """`--set cube.alias_hypotheses=-1,-2` adds two azimuth rows per range group (the stored
+    input's shape and config say so, and the first four groups are the default input's); a
+    build never reuses finished parts of another input."""
+    import dataclasses
+
+    from experiments.simulate_cubes import parse_args
+
+    args = parse_args(["--out", str(tmp_path / "a.h5"), "--set", "cube.alias_hypotheses=-1,-2"])
+    alias = args.cube_config()
+    assert alias == dataclasses.replace(CubeConfig.cpu(), alias_hypotheses=(-1, -2))
+    for bad in (["--set", "train.epochs=3"], ["--set", "cube.alias_hypotheses=0"]):
+        with pytest.raises(SystemExit):
+            parse_args(["--out", str(tmp_path / "b.h5"), *bad])
+    plan = cd.training_plan(train_frames=2, val_frames=0, duration=0.4, seed=5)[:1]
+    out = tmp_path / "alias.h5"
+    monkeypatch.setattr(cd.shutil, "rmtree", lambda path: None)  # keep the parts
+    cd.simulate_cube_dataset(out, plan, cube_config=alias, workers=1, progress=False)
+    with cd.CubeDataset(out) as ds:
+        assert ds.cube_config == alias and ds.cube_shape == (32 * 6, 16, 64)
+        cubes = ds.cubes(np.arange(ds.num_frames("train")))
+    sim = SequenceSimulator(plan[0].name, plan[0].config, calib_seed=plan[0].calib_seed)
+    raw = np.asarray(make_cube_fn(sim.calib, CubeConfig.cpu())(sim.adc_frame(0)[None]))[0]
+    # the default groups of frame 0, up to the per-frame RMS (which the extra rows change)
+    got = cubes[0].reshape(32, 6, 16, 64)[:, :4]
+    ref = raw.reshape(32, 4, 16, 64)
+    scale = np.vdot(ref, got) / np.vdot(ref, ref)
+    np.testing.assert_allclose(got, scale * ref, atol=3e-3 * np.abs(got).max())
+    out.unlink()
+    with pytest.raises(DatasetError, match="another input"):
+        cd.simulate_cube_dataset(out, plan, workers=1, progress=False)  # the default input
+    assert not out.exists()

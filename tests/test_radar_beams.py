@@ -197,3 +197,52 @@ def test_bad_beam_config_is_refused():
         prepare_cube(ti_cascade_calib(), CubeConfig(range_decimation=3, angle_mode="beams"))
     with pytest.raises(ValueError, match="azimuth_extent"):
         CubeConfig(angle_mode="beams", azimuth_extent=1.5)
+
+
+ALIAS = dataclasses.replace(CPU, alias_hypotheses=(-1, -2, 1))
+
+
+@pytest.mark.parametrize("wraps", [0, -1, -2, 1])
+def test_an_aliased_scatterer_is_sharp_on_its_azimuth_in_its_hypothesis_row(wraps):
+    """A scatterer whose radial velocity wrapped n times: the plain azimuth row (compensated
+    with the aliased bin velocity) moves its peak off its beam (2 beams for one wrap) and
+    spreads it (the
+    residual 2 pi n m / 12 over TX slots); the row of hypothesis n has it on its true beam with
+    the energy of an unwrapped one. The extra rows follow the elevation beams, so groups 0..3
+    are the default input's."""
+    wf = ti_cascade_waveform()
+    vax = velocity_axis(wf)
+    span = (vax[1] - vax[0]) * vax.size  # the unambiguous interval, 3.99 m/s
+    k_true = 20
+    u_y = azimuth_grid(ALIAS.azimuth_beams, ALIAS.azimuth_extent)[k_true]
+    frame = scatterer_frame(7.3, vax[8] + 0.3 * (vax[1] - vax[0]) + wraps * span,
+                            direction(u_y, 0.0))  # fmt: skip
+    cube = cube_of(frame, ALIAS).reshape(-1, ALIAS.beam_groups, NL, ALIAS.azimuth_beams)
+    np.testing.assert_allclose(cube[:, :GROUPS], split_groups(cube_of(frame)), rtol=1e-4,
+                               atol=1e-4 * np.abs(cube).max())  # fmt: skip
+    power = np.abs(cube) ** 2
+    r, d, _ = np.unravel_index(np.argmax(power[:, 0]), power[:, 0].shape)
+    row_of = {0: 0, **{n: GROUPS + h for h, n in enumerate(ALIAS.alias_hypotheses)}}
+
+    def peak_and_top3(group):
+        line = power[r, group, d]
+        return int(np.argmax(line)), np.sort(line)[::-1][:3].sum() / line.sum()
+
+    beam, top3 = peak_and_top3(row_of[wraps])
+    assert beam == k_true and top3 > 0.95
+    if wraps:
+        plain_beam, plain_top3 = peak_and_top3(0)
+        assert plain_beam != k_true and plain_top3 < 0.8
+        if abs(wraps) == 1:
+            assert plain_beam == k_true - 2 * wraps
+
+
+def test_alias_hypotheses_are_checked_and_survive_json():
+    assert ALIAS.beam_groups == 1 + CPU.elevation_beams + 3
+    assert CubeConfig(angle_mode="beams", alias_hypotheses=[-1, -2]).alias_hypotheses == (-1, -2)
+    hash(CubeConfig(angle_mode="beams", alias_hypotheses=[-1]))  # static under jit
+    for bad in ((0,), (-1, -1), (1.5,), "12"):
+        with pytest.raises(ValueError, match="alias_hypotheses"):
+            CubeConfig(angle_mode="beams", alias_hypotheses=bad)
+    with pytest.raises(ValueError, match="alias_hypotheses: needs angle_mode 'beams'"):
+        CubeConfig(alias_hypotheses=(-1,))

@@ -13,7 +13,15 @@ keeps what the velocity needs, at about the same number of cells:
 - **TDM-MIMO phase compensated** per Doppler bin: TX slot m of a target at the bin's radial
   velocity v_d carries `4 pi v_d m Tc / lambda_D` (`axes.tdm_doppler_phase`), removed before the
   beams are formed. A target whose speed aliased k times keeps `2 pi k m / M` across TX slots,
-  which smears and shifts its beams: the alias cue is exposed, not lost;
+  which smears and shifts its beams: the alias cue is exposed, not lost. Measured on one
+  scatterer (`tests/test_radar_beams.py`): one wrap moves its azimuth peak by 2 beams (0.05 in
+  u_y) and leaves 71 % of its energy in the 3 strongest, two wraps 42 %. A platform at 5 m/s
+  wraps once (the cascade's interval is 3.99 m/s), which at that speed reads as about
+  0.25 m/s of lateral velocity;
+- **alias-hypothesis rows** (groups 1 + E .., `CubeConfig.alias_hypotheses`, none by default):
+  the azimuth row again, compensated as if the radial velocity had wrapped n times
+  (`v_d + n V_u`, V_u = lambda_D / (2 T_loop)). A scatterer that wrapped n times is sharp and
+  on its true azimuth in the row of hypothesis n;
 - **azimuth beams** (group 0): all 144 channels of the elevation-0 row (86 distinct positions,
   the uniform half-wavelength row; channels sharing a position are averaged), Hann taper over the
   positions, steered to `azimuth_beams` direction cosines u_y uniform on
@@ -109,12 +117,16 @@ def beam_weights(
     azimuth_extent: float,
     elevation_extent: float,
     doppler_fftshift: bool,
+    alias_hypotheses: tuple[int, ...] = (),
 ) -> np.ndarray:
-    """(doppler_bins, V, (1 + E) * A) complex128: TDM compensation and beamforming in one.
+    """(doppler_bins, V, (1 + E + H) * A) complex128: TDM compensation and beamforming in one.
 
-    `out[d, c, g * A + k] = exp(-j phi_tdm(v_d, m_c)) w_g[c]
+    `out[d, c, g * A + k] = exp(-j phi_tdm(v_d + n_g V_u, m_c)) w_g[c]
     exp(-j (2 pi / lambda)(s_az u_y,k (y_c - y_g) + s_el u_z,g (z_c - z_g)))`, group g = 0 the
-    azimuth row (u_z = 0), g = 1..E the elevation beams (module docstring).
+    azimuth row (u_z = 0), g = 1..E the elevation beams (n_g = 0), and g = 1 + E + h the
+    azimuth row again, compensated as if the radial velocity had wrapped n_g =
+    `alias_hypotheses[h]` times (module docstring). V_u = lambda_D / (2 T_loop) is the
+    unambiguous Doppler interval.
     """
     wf, ant, conv = calib.waveform, calib.antenna, calib.conventions
     pos = virtual_array_positions(ant)  # (V, 3) m
@@ -132,9 +144,15 @@ def beam_weights(
         z = conv.array_phase_sign_elevation * (pos[:, 2] - centre[2]) * u_z_beam
         return w[:, None] * np.exp(-1j * k_wave * (y + z[:, None]))
 
-    groups = [steering(w_row, 0.0)] + [steering(w_el, u) for u in u_z]
-    steer = np.concatenate(groups, axis=1)  # (V, G * A)
+    row = steering(w_row, 0.0)
+    groups = [row] + [steering(w_el, u) for u in u_z] + [row] * len(alias_hypotheses)
+    wraps = [0] * (1 + u_z.size) + [int(n) for n in alias_hypotheses]
     v_d = velocity_axis(wf, wf.num_chirps_per_frame, doppler_fftshift)
-    tdm = tdm_doppler_phase(wf, v_d)  # (D, num_tx)
-    tdm_channels = np.repeat(tdm, ant.num_rx, axis=1)  # (D, V), tx-major
-    return np.exp(-1j * tdm_channels)[:, :, None] * steer[None]
+    span = wf.doppler_wavelength_for(1) / (2.0 * wf.loop_period)  # unambiguous interval V_u
+
+    def compensated(steer, n):
+        tdm = tdm_doppler_phase(wf, v_d + n * span)  # (D, num_tx)
+        tdm_channels = np.repeat(tdm, ant.num_rx, axis=1)  # (D, V), tx-major
+        return np.exp(-1j * tdm_channels)[:, :, None] * steer[None]
+
+    return np.concatenate([compensated(g, n) for g, n in zip(groups, wraps, strict=True)], axis=2)

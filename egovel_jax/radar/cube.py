@@ -134,10 +134,13 @@ class CubeConfig:
             (`egovel_jax.radar.beams`: TDM-compensated azimuth and elevation beams).
         azimuth_beams, elevation_beams, azimuth_extent, elevation_extent: the beam grids
             (direction cosines u_y on [-extent, extent), u_z on [-extent, extent]).
+        alias_hypotheses: wrap counts n (nonzero ints, distinct): for each, one more group,
+            the azimuth row with the TDM phase of `v_d + n V_u` compensated
+            (`beams.beam_weights`; beams mode). () by default.
 
     Output shape (B, range_bins / k * groups, doppler, angle): groups = 1 for the channel FFT
-    and 1 + elevation_beams for beams (channel index = range group * groups + group), angle =
-    angle_bins or azimuth_beams.
+    and 1 + elevation_beams + len(alias_hypotheses) for beams (channel index = range group *
+    groups + group), angle = angle_bins or azimuth_beams.
     """
 
     range_window: str = "blackman"
@@ -153,8 +156,28 @@ class CubeConfig:
     elevation_beams: int = 3
     azimuth_extent: float = 0.8
     elevation_extent: float = 1.0 / 3.0
+    alias_hypotheses: tuple[int, ...] = ()
 
     def __post_init__(self):
+        # JSON (a dataset's attrs, config.json) gives a list; the config must stay hashable
+        hyp = self.alias_hypotheses
+        if isinstance(hyp, (list, tuple)):
+            object.__setattr__(self, "alias_hypotheses", tuple(hyp))
+        hyp = self.alias_hypotheses
+        if not isinstance(hyp, tuple) or not all(
+            isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n != 0 for n in hyp
+        ):
+            raise ValueError(
+                "CubeConfig.alias_hypotheses: expected a tuple of nonzero ints (wrap counts), "
+                f"found {hyp!r}"
+            )
+        if len(set(hyp)) != len(hyp):
+            raise ValueError(f"CubeConfig.alias_hypotheses: repeated wrap counts in {hyp!r}")
+        if hyp and self.angle_mode != "beams":
+            raise ValueError(
+                "CubeConfig.alias_hypotheses: needs angle_mode 'beams', found "
+                f"{self.angle_mode!r} with {hyp!r}"
+            )
         for field_name in ("range_window", "doppler_window", "angle_window"):
             value = getattr(self, field_name)
             if value not in WINDOWS:
@@ -183,9 +206,12 @@ class CubeConfig:
 
     @property
     def beam_groups(self) -> int:
-        """Channel groups per range group: 1 for the channel FFT, 1 + elevation_beams for
-        beams (the azimuth row, then each elevation beam)."""
-        return 1 + self.elevation_beams if self.angle_mode == "beams" else 1
+        """Channel groups per range group: 1 for the channel FFT, 1 + elevation_beams +
+        len(alias_hypotheses) for beams (the azimuth row, each elevation beam, each alias
+        hypothesis's row)."""
+        if self.angle_mode != "beams":
+            return 1
+        return 1 + self.elevation_beams + len(self.alias_hypotheses)
 
     @classmethod
     def paper(cls) -> CubeConfig:
@@ -326,6 +352,7 @@ def prepare_cube(calib: Calib, config: CubeConfig = CubeConfig()) -> CubePrep:
                     config.azimuth_extent,
                     config.elevation_extent,
                     config.doppler_fftshift,
+                    config.alias_hypotheses,
                 ),
                 jnp.complex64,
             )
