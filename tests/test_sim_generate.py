@@ -3,6 +3,8 @@
 docs/design.md §3 (the layout), §9 (the simulator).
 """
 
+import json
+
 import numpy as np
 import pytest
 
@@ -85,6 +87,22 @@ def test_reuse_force_and_parameter_mismatch(written, monkeypatch):
     monkeypatch.setattr(generate, "SIM_VERSION", "0")
     with pytest.raises(FileExistsError, match="other parameters.*sim_version.*--force"):
         simulate_sequence("edgar_army5", root, SimConfig(duration=1.0), progress=False)
+    monkeypatch.undo()
+    # Written before a config field existed: reused where the field's default is asked for.
+    real_read = generate.read_truth
+
+    def older(path):
+        truth = dict(real_read(path))
+        meta = json.loads(json.dumps(truth["metadata"]))
+        del meta["config"]["speed_scale"], meta["config"]["radar"]["floor_paths"]
+        return {**truth, "metadata": meta}
+
+    monkeypatch.setattr(generate, "read_truth", older)
+    again = simulate_sequence("edgar_army5", root, SimConfig(duration=1.0), progress=False)
+    assert again.reused
+    with pytest.raises(FileExistsError, match="other parameters.*config"):
+        simulate_sequence("edgar_army5", root, SimConfig(duration=1.0, speed_scale=1.2),
+                          progress=False)  # fmt: skip
     monkeypatch.undo()
     (root / "outdoors_run3").mkdir()
     with pytest.raises(FileExistsError, match="not a simulated sequence"):

@@ -75,15 +75,14 @@ def test_longboard_is_fast_and_smooth(sims):
 def test_speed_scale_scales_the_speed_and_nothing_else(sims, name):
     """The same world and run at 1.3x the speed range: the sigmoid speed profile maps
     [lo, hi] to [1.3 lo, 1.3 hi], so the design speed scales by 1.3 (the same
-    random process), up to the gait's oscillations, which average out; the default leaves the
-    metadata as it was."""
+    random process), up to the gait's oscillations, which average out."""
     fast = SequenceSimulator(name, SimConfig.noiseless(duration=8.0, speed_scale=1.3))
     slow = sims[name]
     t = np.linspace(0.0, 8.0, 81)
     v_fast = np.linalg.norm(fast.trajectory.evaluate(t).velocity[:, :2], axis=1)
     v_slow = np.linalg.norm(slow.trajectory.evaluate(t).velocity[:, :2], axis=1)
     assert 1.27 < v_fast.mean() / v_slow.mean() < 1.33
-    assert "speed_scale" not in slow.config.flags()
+    assert slow.config.flags()["speed_scale"] == 1.0
     assert fast.config.flags()["speed_scale"] == 1.3
     with pytest.raises(ValueError, match="speed_scale"):
         SequenceSimulator(name, SimConfig.noiseless(duration=1.0, speed_scale=0.0))

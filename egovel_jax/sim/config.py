@@ -167,6 +167,4 @@ class SimConfig(NamedTuple):
         d = self._asdict()
         d["radar"] = self.radar._asdict()
         d["conventions"] = self.conventions.to_dict()
-        if self.speed_scale == 1.0:
-            del d["speed_scale"]  # added after version 3's sequences were written: same output
         return d

@@ -642,6 +642,7 @@ def simulate_sequence(
     ensure_calib(out_root, sim.calib, force=force)
     if sim_meta is not None:
         want = json.loads(json.dumps(sim.metadata()))
+        sim_meta = with_new_defaults(sim_meta)
         if sim_meta == want:
             log.info("%s: reusing the existing simulated sequence", seq_dir)
             return SimResult(seq_dir, sim.num_frames, _folder_bytes(seq_dir), 0.0, True)
@@ -672,6 +673,30 @@ def simulate_sequence(
     return SimResult(
         seq_dir, sim.num_frames, _folder_bytes(seq_dir), time.perf_counter() - start, False
     )
+
+
+def with_new_defaults(metadata: dict) -> dict:
+    """`metadata` of a written sequence with the config keys added since filled in with the
+    fields' defaults, at every level (`radar`, `conventions`).
+
+    A `SimConfig` field added later defaults to what the simulator did before it existed, so a
+    sequence written before then is what that default makes, and is still reused.
+    """
+    config = metadata.get("config")
+    if not isinstance(config, dict):
+        return metadata
+
+    def fill(stored: dict, defaults: dict) -> dict:
+        out = dict(stored)
+        for key, value in defaults.items():
+            if key not in out:
+                out[key] = value
+            elif isinstance(value, dict) and isinstance(out[key], dict):
+                out[key] = fill(out[key], value)
+        return out
+
+    defaults = json.loads(json.dumps(SimConfig().flags()))
+    return {**metadata, "config": fill(config, defaults)}
 
 
 def _with_callback(it, cb):
