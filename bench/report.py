@@ -644,6 +644,18 @@ NOTES = """\
   (`jax.jit(compiler_options=...)` rejects map-valued options), so the library does not set it;
   a script that tunes the filter by gradient can export it. It roughly doubles the compile time
   of the gradient.
+- **The threshold against speed and compile time** (`python -m bench.bench_filter_threshold`,
+  one process per threshold, 2026-12-18, idle 2 cores; forward and realistic schedule in IMU
+  steps/s, gradient over forward, compile seconds of the forward / gradient / gradient vmapped
+  over 8): XLA's default (about 1 kB) 1.01 M, 1.02 M, x5.36, 1.8 / 7.8 / 11.0 s; 64 kB 1.21 M,
+  1.22 M, x4.87; 1 MB 1.50 M, 1.45 M, x3.85, 3.3 / 17.3 / 10.9 s; 16 MB 1.56 M, 1.57 M,
+  x3.98; 1 GB 1.54 M, 1.59 M, x3.87. The `cpu` network's train step (6.0-6.2 samples/s at
+  batch 32) and inference (37-49 ms/frame) did not move beyond their noise at any threshold.
+  So 1 MB already gives the whole gain, but it also doubles the compile time, and
+  `experiments.fuse` and `evaluate` compile the filter once per sequence length and run it a
+  few times: there the flag costs more than it saves (1.5 s more compile against about 6 ms
+  saved per 60 s run). Setting it at import (as some libraries do) would also change every
+  other program in the user's process; it stays a choice for gradient-heavy scripts.
 - **What was tried for the gradient** (development A/B timings, each variant compiled in one
   process and called in alternation, 60 s sequence, loss forward about 8 ms, machine load about 5
   on 2 cores; minimum of 12-25 calls each, against the code before in the same process):
