@@ -46,21 +46,23 @@ def compile_times() -> dict:
     init = ekf.init_from_groundtruth(streams.q0, streams.v0)
     noise = jnp.stack([params.gyro_noise_density, params.accel_noise_density,
                        params.gyro_bias_random_walk, params.accel_bias_random_walk])  # fmt: skip
-    truth = ekf.jit_filter()(params, inputs, init).radar_velocity
+    # the forward first: compiling it here for the truth would leave the timed one a cache hit
+    t0 = time.perf_counter()
+    forward = ekf.jit_filter().lower(params, inputs, init).compile()
+    out = {"forward_s": time.perf_counter() - t0}
+    truth = forward(params, inputs, init).radar_velocity
 
     def batch(tree):
         return jax.tree_util.tree_map(lambda a: jnp.stack([a] * 8), tree)
 
     grad = jax.grad(bf._velocity_loss)
     cases = {
-        "forward_s": (ekf.jit_filter(), (params, inputs, init)),
         "gradient_s": (ekf.jit_filter(grad), (noise, params, inputs, init, truth)),
         "gradient_vmap8_s": (
             ekf.jit_filter(jax.vmap(grad, in_axes=(None, None, 0, 0, 0))),
             (noise, params, batch(inputs), batch(init), batch(truth)),
         ),
     }
-    out = {}
     for name, (fn, args) in cases.items():
         t0 = time.perf_counter()
         fn.lower(*args).compile()
@@ -68,17 +70,27 @@ def compile_times() -> dict:
     return out
 
 
+def _run(cmd: list[str], env: dict) -> subprocess.CompletedProcess:
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if r.returncode != 0:
+        raise RuntimeError(
+            f"{' '.join(cmd[1:])} (XLA_FLAGS={env['XLA_FLAGS']!r}) failed:\n{r.stderr[-2000:]}"
+        )
+    return r
+
+
 def run_threshold(threshold: str, repeats: int) -> dict:
-    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {flags_for(threshold)}")
+    # (XLA reads a value that does not start with "--" as a file name: no stray spaces)
+    flags = " ".join(f for f in (os.environ.get("XLA_FLAGS", ""), flags_for(threshold)) if f)
+    env = dict(os.environ, XLA_FLAGS=flags)
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "filter.json"
         cmd = [sys.executable, "-m", "bench.bench_filter", "--batches", "8", "--repeats",
                str(repeats), "--baseline-repeats", "1", "--no-before", "--updates", "ekf",
                "--json", str(out)]  # fmt: skip
-        subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
+        _run(cmd, env)
         speed = json.loads(out.read_text())
-        probe = [sys.executable, "-m", "bench.bench_filter_threshold", "--compile-only"]
-        times = subprocess.run(probe, env=env, check=True, capture_output=True, text=True)
+        times = _run([sys.executable, "-m", "bench.bench_filter_threshold", "--compile-only"], env)
     return {
         "threshold": threshold,
         "steps_per_s": speed["jax"]["single"]["imu_steps_per_s"],

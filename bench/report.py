@@ -645,17 +645,20 @@ NOTES = """\
   a script that tunes the filter by gradient can export it. It roughly doubles the compile time
   of the gradient.
 - **The threshold against speed and compile time** (`python -m bench.bench_filter_threshold`,
-  one process per threshold, 2026-12-18, idle 2 cores; forward and realistic schedule in IMU
-  steps/s, gradient over forward, compile seconds of the forward / gradient / gradient vmapped
-  over 8): XLA's default (about 1 kB) 1.01 M, 1.02 M, x5.36, 1.8 / 7.8 / 11.0 s; 64 kB 1.21 M,
-  1.22 M, x4.87; 1 MB 1.50 M, 1.45 M, x3.85, 3.3 / 17.3 / 10.9 s; 16 MB 1.56 M, 1.57 M,
-  x3.98; 1 GB 1.54 M, 1.59 M, x3.87. The `cpu` network's train step (6.0-6.2 samples/s at
-  batch 32) and inference (37-49 ms/frame) did not move beyond their noise at any threshold.
-  So 1 MB already gives the whole gain, but it also doubles the compile time, and
-  `experiments.fuse` and `evaluate` compile the filter once per sequence length and run it a
-  few times: there the flag costs more than it saves (1.5 s more compile against about 6 ms
-  saved per 60 s run). Setting it at import (as some libraries do) would also change every
-  other program in the user's process; it stays a choice for gradient-heavy scripts.
+  one process per threshold, 2026-12-18 08:09-08:15, idle 2 cores; forward and realistic
+  schedule in IMU steps/s, gradient over forward, compile seconds of the forward / gradient /
+  gradient vmapped over 8): XLA's default (about 1 kB) 1.07 M, 1.07 M, x5.40, 1.7 / 7.4 /
+  10.8 s; 64 kB 0.93 M, 0.93 M, x5.04, 1.9 / 8.0 / 11.0 s; 1 MB 1.58 M, 1.56 M, x4.01, 2.6 /
+  14.3 / 10.4 s; 16 MB 1.55 M, 1.56 M, x3.87, 2.7 / 15.7 / 27.3 s; 1 GB 1.61 M, 1.62 M, x3.88,
+  2.7 / 13.8 / 25.4 s. An earlier run of the same steps by hand gave 1.21 M at 64 kB and the
+  same within 5 % elsewhere; the `cpu` network's train step (6.0-6.2 samples/s at batch 32)
+  and inference (37-49 ms/frame) did not move beyond their noise at any threshold there. So
+  1 MB already gives the whole gain, but it doubles the gradient's compile time and adds 0.9 s
+  to the forward's, and `experiments.fuse` and `evaluate` compile the filter once per
+  sequence length and run it a few times: there the flag costs more than it saves (about 6 ms
+  per 60 s run). Setting it at import would also change every other program in the user's
+  process; it stays a choice for gradient-heavy scripts (`experiments.tune_filter
+  --xla-small-loops`).
 - **What was tried for the gradient** (development A/B timings, each variant compiled in one
   process and called in alternation, 60 s sequence, loss forward about 8 ms, machine load about 5
   on 2 cores; minimum of 12-25 calls each, against the code before in the same process):
