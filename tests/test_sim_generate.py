@@ -20,6 +20,7 @@ from egovel_jax.sim import (
     generate,
     read_truth,
     simulate_sequence,
+    write,
 )
 from egovel_jax.sim.generate import TEST_SEQUENCES, TRAIN_SEQUENCES, VAL_SEQUENCES
 from egovel_jax.sim.scene import build_scene, place_route
@@ -89,7 +90,7 @@ def test_reuse_force_and_parameter_mismatch(written, monkeypatch):
         simulate_sequence("edgar_army5", root, SimConfig(duration=1.0), progress=False)
     monkeypatch.undo()
     # Written before a config field existed: reused where the field's default is asked for.
-    real_read = generate.read_truth
+    real_read = write.read_truth
 
     def older(path):
         truth = dict(real_read(path))
@@ -97,7 +98,7 @@ def test_reuse_force_and_parameter_mismatch(written, monkeypatch):
         del meta["config"]["speed_scale"], meta["config"]["radar"]["floor_paths"]
         return {**truth, "metadata": meta}
 
-    monkeypatch.setattr(generate, "read_truth", older)
+    monkeypatch.setattr(write, "read_truth", older)
     again = simulate_sequence("edgar_army5", root, SimConfig(duration=1.0), progress=False)
     assert again.reused
     with pytest.raises(FileExistsError, match="other parameters.*config"):

@@ -16,7 +16,8 @@ Modules:
   `places`); `paths`: per-frame propagation paths;
 - `fmcw`: ADC synthesis and the receiver (errors, noise, int16);
 - `imu`: IMU measurements; `calib`: the set's calibration; `config`: `SimConfig`, what to
-  simulate; `generate`: sequences on disk; `sets`: the default set, written in parallel.
+  simulate; `generate`: one sequence in memory (`SequenceSimulator`); `write`: sequences
+  on disk and their reuse; `sets`: the default set, written in parallel.
 
 Typical use: `simulate_sequence("longboard2")` or `simulate_default_set()`.
 """
@@ -30,16 +31,14 @@ from .generate import (
     TRAIN_SEQUENCES,
     VAL_SEQUENCES,
     SequenceSimulator,
-    SimResult,
     parse_sequence,
-    read_truth,
-    simulate_sequence,
 )
 from .imu import ImuNoise, ImuTruth, simulate_imu, true_imu
 from .paths import FramePaths, RadarModel, frame_paths
 from .scene import KINDS, PLACE_MODELS, Scene, build_scene, place_route
 from .sets import default_set, default_set_bytes, simulate_default_set
 from .trajectory import GRAVITY, RIDE, WALK, Kinematics, SensorKinematics, Trajectory
+from .write import SimResult, read_truth, simulate_sequence
 
 __all__ = [
     "CALIB_SEED",

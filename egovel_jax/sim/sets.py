@@ -1,7 +1,7 @@
 """The default simulated set on disk: what it holds, what it needs, and its parallel writer.
 
 `simulate_default_set` writes the paper's training and test sequences and one validation run per
-training place (`default_set`) through `egovel_jax.sim.generate.simulate_sequence`, several
+training place (`default_set`) through `egovel_jax.sim.write.simulate_sequence`, several
 sequences at a time in worker processes, after checking the disk can hold them (docs/simulator.md,
 the disk plan).
 """
@@ -16,14 +16,8 @@ from ..coloradar import sim_data_root
 from ..coloradar.layout import SIM_TRUTH_FILE
 from .calib import CALIB_SEED, ensure_calib, simulated_calib
 from .config import DEFAULT_TEST_DURATION, DEFAULT_TRAIN_DURATION, TEST_DURATIONS, SimConfig
-from .generate import (
-    TEST_SEQUENCES,
-    TRAIN_SEQUENCES,
-    VAL_SEQUENCES,
-    SequenceSimulator,
-    SimResult,
-    simulate_sequence,
-)
+from .generate import TEST_SEQUENCES, TRAIN_SEQUENCES, VAL_SEQUENCES, SequenceSimulator
+from .write import SimResult, simulate_sequence
 
 __all__ = ["FRAME_BYTES", "default_set", "default_set_bytes", "simulate_default_set"]
 
