@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import shutil
 import signal
@@ -48,7 +49,7 @@ from tqdm.auto import tqdm
 
 from .dataset import SPLITS, Batch, DatasetError, NormStats, _prefetched
 from .parallel import row_batches
-from .radar import CubeConfig
+from .radar import CubeConfig, cube_shape, ti_cascade_calib
 
 log = logging.getLogger("egovel_jax.cube_dataset")
 
@@ -354,11 +355,8 @@ def _check_free_space(out_path: Path, plan, cube_config: CubeConfig) -> None:
     from .sim import SequenceSimulator
 
     frames = sum(SequenceSimulator.frame_count(p.config) for p in plan)
-    # cells per cube on the cascade (256 samples, 16 loops, 192 channels): 32 x 4 channels x
-    # 16 x 64 for the CPU input
-    c = cube_config
-    channels = (c.range_bins or 256) // c.range_decimation * c.beam_groups
-    cells = channels * 16 * (c.azimuth_beams if c.angle_mode == "beams" else c.angle_bins or 192)
+    # the simulated sensor is the TI cascade: 128 x 16 x 64 cells for the CPU input
+    cells = math.prod(cube_shape(ti_cascade_calib(), cube_config))
     need = 2 * frames * cells * 4  # parts + the assembled file, float16 pairs
     free = shutil.disk_usage(out_path.parent if out_path.parent.exists() else Path.cwd()).free
     if need > free:

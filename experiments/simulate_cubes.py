@@ -31,15 +31,12 @@ class SimulateCubesArgs:
     cube_overrides: tuple[tuple[str, object], ...] = ()
 
     def cube_config(self):
-        """`CubeConfig.cpu()` with the `--set cube.*` fields replaced."""
-        from egovel_jax.overrides import OverrideError
-        from egovel_jax.radar import CubeConfig
+        """The `cpu` preset's input (`CubeConfig.cpu()`) with the `--set cube.*` fields
+        replaced (`overrides.apply_overrides`)."""
+        from egovel_jax.inference import get_config
+        from egovel_jax.overrides import apply_overrides
 
-        fields = {key.partition(".")[2]: value for key, value in self.cube_overrides}
-        try:
-            return dataclasses.replace(CubeConfig.cpu(), **fields)
-        except (TypeError, ValueError) as e:
-            raise OverrideError(f"--set {fields}: {e}") from None
+        return apply_overrides(get_config("cpu"), dict(self.cube_overrides)).cube
 
 
 def parse_args(argv: list[str] | None = None) -> SimulateCubesArgs:

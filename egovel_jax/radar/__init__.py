@@ -2,9 +2,9 @@
 and the virtual array (docs/design.md §3), and the reference cascade calibration.
 
 Public API:
-- `CubeConfig`, `CubePrep`, `prepare_cube`, `adc_to_cube` (jit, batched), `make_cube_fn`,
-  `adc_to_range_doppler`, `adc_to_range_profiles`, `adc_to_cube_numpy` (NumPy reference),
-  `phase_frequency_correction`, `window`;
+- `CubeConfig`, `CubePrep`, `prepare_cube`, `cube_shape`, `adc_to_cube` (jit, batched),
+  `make_cube_fn`, `adc_to_range_doppler`, `adc_to_range_profiles`, `adc_to_cube_numpy` (NumPy
+  reference), `phase_frequency_correction`, `window`;
 - `virtual_array_positions`, `azimuth_row_indices`, `range_axis`, `velocity_axis`, `angle_axis`,
   `tdm_doppler_phase`;
 - `ti_cascade_calib`, `ti_cascade_waveform`, `ti_cascade_antenna`;
@@ -33,6 +33,7 @@ from .cube import (
     adc_to_cube_numpy,
     adc_to_range_doppler,
     adc_to_range_profiles,
+    cube_shape,
     make_cube_fn,
     phase_frequency_correction,
     prepare_cube,
@@ -77,6 +78,7 @@ __all__ = [
     "make_cube_fn",
     "phase_frequency_correction",
     "prepare_cube",
+    "cube_shape",
     "range_axis",
     "tdm_doppler_phase",
     "ti_cascade_antenna",

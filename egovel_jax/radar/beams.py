@@ -150,9 +150,9 @@ def beam_weights(
     v_d = velocity_axis(wf, wf.num_chirps_per_frame, doppler_fftshift)
     span = wf.doppler_wavelength_for(1) / (2.0 * wf.loop_period)  # unambiguous interval V_u
 
-    def compensated(steer, n):
-        tdm = tdm_doppler_phase(wf, v_d + n * span)  # (D, num_tx)
-        tdm_channels = np.repeat(tdm, ant.num_rx, axis=1)  # (D, V), tx-major
-        return np.exp(-1j * tdm_channels)[:, :, None] * steer[None]
-
-    return np.concatenate([compensated(g, n) for g, n in zip(groups, wraps, strict=True)], axis=2)
+    # (D, V) TDM compensation per wrap count, tx-major channels
+    tdm = {n: np.exp(-1j * np.repeat(tdm_doppler_phase(wf, v_d + n * span), ant.num_rx, axis=1))
+           for n in set(wraps)}  # fmt: skip
+    return np.concatenate(
+        [tdm[n][:, :, None] * g[None] for g, n in zip(groups, wraps, strict=True)], axis=2
+    )

@@ -161,9 +161,9 @@ class CubeConfig:
     def __post_init__(self):
         # JSON (a dataset's attrs, config.json) gives a list; the config must stay hashable
         hyp = self.alias_hypotheses
-        if isinstance(hyp, (list, tuple)):
-            object.__setattr__(self, "alias_hypotheses", tuple(hyp))
-        hyp = self.alias_hypotheses
+        if isinstance(hyp, list):
+            hyp = tuple(hyp)
+            object.__setattr__(self, "alias_hypotheses", hyp)
         if not isinstance(hyp, tuple) or not all(
             isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n != 0 for n in hyp
         ):
@@ -308,6 +308,13 @@ def _sizes(calib: Calib, config: CubeConfig) -> tuple[int, int, int, int, int, i
             f"CubeConfig.angle_bins: below {nv} channels it must divide {nv}, found {na}"
         )
     return ntx, nrx, nl, ns, nr, na
+
+
+def cube_shape(calib: Calib, config: CubeConfig = CubeConfig()) -> tuple[int, int, int]:
+    """(channels, doppler, angle) of one frame's cube (`CubeConfig`'s output shape)."""
+    _, _, nl, _, nr, na = _sizes(calib, config)
+    angle = config.azimuth_beams if config.angle_mode == "beams" else na
+    return nr // config.range_decimation * config.beam_groups, nl, angle
 
 
 def prepare_cube(calib: Calib, config: CubeConfig = CubeConfig()) -> CubePrep:
