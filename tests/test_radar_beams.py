@@ -206,10 +206,9 @@ ALIAS = dataclasses.replace(CPU, alias_hypotheses=(-1, -2, 1))
 def test_an_aliased_scatterer_is_sharp_on_its_azimuth_in_its_hypothesis_row(wraps):
     """A scatterer whose radial velocity wrapped n times: the plain azimuth row (compensated
     with the aliased bin velocity) moves its peak off its beam (2 beams for one wrap) and
-    spreads it (the
-    residual 2 pi n m / 12 over TX slots); the row of hypothesis n has it on its true beam with
-    the energy of an unwrapped one. The extra rows follow the elevation beams, so groups 0..3
-    are the default input's."""
+    spreads it (the residual 2 pi n m / 12 over TX slots); the row of hypothesis n has it on
+    its true beam with the energy of an unwrapped one. The extra rows follow the elevation
+    beams, so groups 0..3 are the default input's."""
     wf = ti_cascade_waveform()
     vax = velocity_axis(wf)
     span = (vax[1] - vax[0]) * vax.size  # the unambiguous interval, 3.99 m/s
