@@ -185,7 +185,8 @@ def check_resume_overrides(
             continue
         section, _, name = key.partition(".")
         recorded = stored.get(section, {}).get(name, "<missing>")
-        if to_json(value) != recorded:
+        # config.json holds a tuple as a list, `with_defaults` gives it back as a tuple
+        if to_json(value) != to_json(recorded):
             conflicts.append(f"  {key}: the run has {recorded!r}, --set asks for {value!r}")
     if conflicts:
         raise ConfigMismatchError(

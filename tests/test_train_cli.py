@@ -125,6 +125,18 @@ def test_overrides_are_recorded_in_the_run_config(overridden_run):
     assert I.load_trained_model(out).config.name == "tiny"
 
 
+def test_resume_accepts_the_same_tuple_override_and_refuses_another(tmp_path):
+    """config.json stores a tuple field as a list and `with_defaults` returns it as a tuple: the
+    same `--set cube.alias_hypotheses=-1,-2` agrees with either form; another value does not."""
+    run_config = O.apply_overrides(I.get_config("cpu"), {"cube.alias_hypotheses": (-1, -2)})
+    as_json = json.loads(json.dumps(run_config.to_dict()))
+    assert as_json["cube"]["alias_hypotheses"] == [-1, -2]
+    for stored in (as_json, I.with_defaults(as_json)):
+        O.check_resume_overrides(tmp_path, stored, {"cube.alias_hypotheses": (-1, -2)})
+        with pytest.raises(ckpt.ConfigMismatchError, match="cube.alias_hypotheses: the run has"):
+            O.check_resume_overrides(tmp_path, stored, {"cube.alias_hypotheses": (-1,)})
+
+
 def test_resume_refuses_conflicting_overrides_and_keeps_recorded_ones(overridden_run, capsys):
     out, source, _ = overridden_run
     with pytest.raises(ckpt.ConfigMismatchError) as e:
