@@ -233,3 +233,56 @@ def test_doppler_lsq_with_correlated_errors_fuses_to_a_consistent_covariance():
     assert nees["white"] > 20 and nees["fitted"] < 8, nees
     with pytest.raises(ValueError, match="FuseConfig.correlated_noise: expected one of"):
         FuseConfig(correlated_noise="lsq")
+
+
+@pytest.fixture(scope="module")
+def excursion_ride():
+    """The foreign ride's miss, reproduced without a network (docs/fusion.md, "Where fusion
+    still loses"): the foreign configuration's ride (consumer IMU on its side, 3-6 m/s) and a
+    source like our network there, AR(1) errors (rho 0.9, sigma 0.25 / 0.1 / 0.1 m/s, claimed
+    honestly) with three stretches of 1.2-2 s in which x is 0.8-1.2 m/s low. The noise model
+    (fixed R, correlation time) comes from a draw without the stretches, as validation data
+    would give it."""
+    seq, truth = _imu_case(SimConfig.foreign(duration=30.0), "longboard_run2")
+    n = truth.shape[0]
+    rng = np.random.default_rng(2)
+    sigma = np.array([0.25, 0.1, 0.1])
+
+    def draw():
+        return sigma * np.stack([_ar1(rng, n, 0.9) for _ in range(3)], axis=1)
+
+    val_err = draw()
+    noise = SourceNoise(
+        network_variance=tuple(np.mean(val_err**2, axis=0)),
+        network_correlation_time=tuple(correlation_time(val_err, np.zeros(n), 0.2)),
+    )
+    err = draw()
+    for start, length, size in ((40, 8, -1.0), (56, 10, -1.2), (100, 6, -0.8)):
+        err[start : start + length, 0] += size
+    cov = np.broadcast_to(np.diag(sigma**2), (n, 3, 3)).copy()
+    estimates = run_methods(seq, truth + err, cov, truth, FuseConfig(), noise=noise)
+    return summarise(estimates, truth)
+
+
+@pytest.mark.parametrize("fused", ["cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma"])
+def test_excursions_of_the_source_on_a_ride_are_not_amplified_into_a_divergence(
+    excursion_ride, fused
+):
+    """What holds today: y and z within the bound, and x within 2x the source (measured:
+    `_vm` 0.51, `_vm_sigma` 0.63 m/s for a source at 0.36; IMU alone 7.3)."""
+    source = np.asarray(excursion_ride["cvrdcnet"]["mae"])
+    imu = np.asarray(excursion_ride["imu_only"]["mae"])
+    mae = np.asarray(excursion_ride[fused]["mae"])
+    bound = 1.1 * np.minimum(source, imu) + 0.02
+    assert np.all(mae[1:] <= bound[1:]), (fused, mae, bound)
+    assert mae[0] < 2.0 * source[0], (fused, mae, source)
+
+
+@pytest.mark.xfail(strict=False, reason="known gap: the filter follows the excursions and lags")
+@pytest.mark.parametrize("fused", ["cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma"])
+def test_excursions_of_the_source_on_a_ride_keep_x_within_the_bound(excursion_ride, fused):
+    """The gap: the filter follows a 2 s excursion (the noise scale, grown on the first one,
+    has come down) and then lags the source's return by 4-6 s, because covariance matching
+    puts the whole innovation excess on the source's R while the state, not the source, is
+    off. A fix shows as XPASS."""
+    _assert_never_hurts(excursion_ride, ((fused, "cvrdcnet"),), "excursion ride")
