@@ -80,6 +80,9 @@ def test_robust_filter_matches_the_reference(seq, x64):
     assert ref.radar_rejected[40:50].sum() >= 3 and ref.radar_applied[90:].all()
     assert ref.radar_source.healthy[90:].all()  # back (overconfident: slowly)
     assert ref.radar_source.noise_scale[30].min() > 4
+    # ... and the fading memory acts (the lag-1 average passes its onset) where it should.
+    np.testing.assert_allclose(out.radar_source.lag_average, ref.radar_source.lag_average, 1e-7)
+    assert ref.radar_source.lag_average.max() > 2 * ekf.ROBUST_DEFAULTS["fading_onset"]
 
 
 def test_overconfident_source_is_scaled_towards_its_true_noise(seq):
@@ -148,6 +151,45 @@ def test_gradient_of_the_robust_filter_is_finite(seq):
     assert abs(float(grad.network_cov_scale)) > 0 and abs(float(grad.gyro_noise_density[0])) > 0
 
 
+def test_fade_covariance_is_a_rank_one_inflation_per_axis(rng, x64):
+    """`fade_covariance` against its definition: h_i^T P h_i scales by alpha_i, a direction
+    uncorrelated with axis i keeps its variance, and alpha = 1 leaves P bit for bit."""
+    from egovel_jax.ekf.robust import fade_covariance
+
+    A = rng.standard_normal((12, 12))
+    P = A @ A.T + 0.1 * np.eye(12)
+    H = rng.standard_normal((3, 12))
+    same = np.asarray(fade_covariance(jnp.asarray(P), jnp.asarray(H), jnp.ones(3)))
+    assert np.array_equal(same, P)
+    alpha = np.array([3.0, 1.0, 1.0])
+    faded = np.asarray(fade_covariance(jnp.asarray(P), jnp.asarray(H), jnp.asarray(alpha)))
+    h = H[0]
+    np.testing.assert_allclose(h @ faded @ h, 3.0 * (h @ P @ h), rtol=1e-12)
+    w = rng.standard_normal(12)
+    w -= (w @ P @ h) / (h @ P @ h) * h  # w^T P h = 0
+    np.testing.assert_allclose(w @ faded @ w, w @ P @ w, rtol=1e-12)
+    np.testing.assert_allclose(faded, faded.T, atol=1e-12)
+    assert np.linalg.eigvalsh(faded - P).min() > -1e-9  # only ever inflates
+
+
+def test_white_innovations_leave_the_fading_off(seq):
+    """An honest source (sigma 0.05 claimed as such): the lag-1 average of its normalised
+    innovations stays near 0, and P is faded on few frames; an offset that persists (the
+    state off by 0.5 m/s, the source right) turns it on."""
+    from egovel_jax.ekf.robust import fading_factors
+
+    params = _robust()
+    out = RUN(params, _inputs(seq, seq.z, seq.radar_cov), _init(seq))
+    lag = np.asarray(out.radar_source.lag_average)
+    assert np.all(np.abs(np.mean(lag[20:], axis=0)) < 0.2), np.mean(lag[20:], axis=0)
+    alpha = np.asarray(jax.vmap(lambda src: fading_factors(params, src))(out.radar_source))
+    assert np.mean(alpha[20:] > 1.0) < 0.1
+    ti = seq.truth_imu
+    off = ekf.init_from_groundtruth(ti.q[0], ti.v_W[0] + np.array([0.5, 0.0, 0.0]), ti.p_W[0])
+    out = RUN(params, _inputs(seq, seq.z, seq.radar_cov), off)
+    assert np.asarray(out.radar_source.lag_average)[1:6].max() > 1.0
+
+
 def test_make_params_refuses_bad_robust_settings():
     with pytest.raises(ValueError, match="noise_adapt_rate"):
         ekf.make_params(noise_adapt_rate=1.0)
@@ -157,6 +199,8 @@ def test_make_params_refuses_bad_robust_settings():
         ekf.make_params(health_off=5.0, health_on=8.0)
     with pytest.raises(ValueError, match="robust_threshold"):
         ekf.make_params(robust_threshold=0.0)
+    with pytest.raises(ValueError, match="fading_max"):
+        ekf.make_params(fading_max=0.5)
 
 
 def test_noise_scale_starts_from_the_spread_of_the_first_second(seq):

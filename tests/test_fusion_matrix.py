@@ -52,11 +52,10 @@ def imu_case(request):
 #: xfail, not strict, so the suite reports them on every run and a fix shows as XPASS:
 #: - far_off on the rotated mount: the first frame is applied (an axis is distrusted on the
 #:   second) and dead reckoning from the slightly changed state drifts differently, over the
-#:   bound on one axis (the tactical case met it once the start levelled on the motion);
-#: - biased / rotated mount: the 0.3 m/s x bias leaks into y through the attitude, 0.0005 over.
+#:   bound on one axis (the tactical case met it once the start levelled on the motion).
+#: (biased / rotated mount, 0.0005 over in y, met it with the fading memory on P.)
 KNOWN_GAPS = {
     ("rotated_mount", "far_off"),
-    ("rotated_mount", "biased"),
 }
 
 
@@ -265,24 +264,10 @@ def excursion_ride():
 
 
 @pytest.mark.parametrize("fused", ["cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma"])
-def test_excursions_of_the_source_on_a_ride_are_not_amplified_into_a_divergence(
-    excursion_ride, fused
-):
-    """What holds today: y and z within the bound, and x within 2x the source (measured:
-    `_vm` 0.51, `_vm_sigma` 0.63 m/s for a source at 0.36; IMU alone 7.3)."""
-    source = np.asarray(excursion_ride["cvrdcnet"]["mae"])
-    imu = np.asarray(excursion_ride["imu_only"]["mae"])
-    mae = np.asarray(excursion_ride[fused]["mae"])
-    bound = 1.1 * np.minimum(source, imu) + 0.02
-    assert np.all(mae[1:] <= bound[1:]), (fused, mae, bound)
-    assert mae[0] < 2.0 * source[0], (fused, mae, source)
-
-
-@pytest.mark.xfail(strict=False, reason="known gap: the filter follows the excursions and lags")
-@pytest.mark.parametrize("fused", ["cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma"])
-def test_excursions_of_the_source_on_a_ride_keep_x_within_the_bound(excursion_ride, fused):
-    """The gap: the filter follows a 2 s excursion (the noise scale, grown on the first one,
-    has come down) and then lags the source's return by 4-6 s, because covariance matching
-    puts the whole innovation excess on the source's R while the state, not the source, is
-    off. A fix shows as XPASS."""
+def test_excursions_of_the_source_on_a_ride_do_not_leave_the_filter_behind(excursion_ride, fused):
+    """Without the fading memory on P the filter follows the second excursion (the noise scale,
+    grown on the first one, has come down) and then lags the source's return by 4-6 s:
+    covariance matching puts the whole innovation excess on the source's R while the state,
+    not the source, is off (`_vm` x 0.514, `_vm_sigma` 0.633 against a bound of 0.412). With
+    it, the innovations' persistence inflates P along x and the state comes back."""
     _assert_never_hurts(excursion_ride, ((fused, "cvrdcnet"),), "excursion ride")

@@ -55,6 +55,10 @@ class FilterParams(NamedTuple):
             does not switch an axis off; two in a row do).
         health_warmup: () frames a source is used before it can be distrusted (a filter
             started from the data is not yet a reference for its sources).
+        fading_onset, fading_gain, fading_max: () the fading memory on P per measurement
+            axis (`egovel_jax.ekf.robust.fading_factors`): H_i P H_i^T is scaled by
+            alpha_i = min(1 + gain max(0, c_i - onset), max), c_i the average of the lag-1
+            products of the axis's normalised innovations (fading_max = 1: off).
     """
 
     gyro_noise_density: Array
@@ -77,6 +81,9 @@ class FilterParams(NamedTuple):
     health_on: Array
     health_nis_cap: Array
     health_warmup: Array
+    fading_onset: Array
+    fading_gain: Array
+    fading_max: Array
 
 
 def _vec3(name, x, dtype):
@@ -174,6 +181,9 @@ def make_params(
     health_on=math.inf,
     health_nis_cap=math.inf,
     health_warmup=0.0,
+    fading_onset=0.5,
+    fading_gain=1.0,
+    fading_max=1.0,
     dtype=None,
 ) -> FilterParams:
     """Build `FilterParams`, broadcasting scalars (defaults: a 3DM-GX5-25 IMU, docs/design.md §9).
@@ -193,6 +203,8 @@ def make_params(
             health_nis_cap: see `FilterParams`; the defaults give the paper's plain EKF.
             `ROBUST_DEFAULTS` holds the settings of the robust fusion.
         noise_scale_bounds: (min, max) of the noise scale lambda.
+        fading_onset, fading_gain, fading_max: see `FilterParams` (the default max 1: no
+            fading, the paper's filter).
         dtype: float dtype (default: JAX's default float).
 
     Raises:
@@ -205,6 +217,11 @@ def make_params(
     if float(health_on) > float(health_off):
         raise ValueError(f"health_on: expected <= health_off ({health_off}), found {health_on}")
     r = _covariance(measurement_covariance, dtype)
+    if not (float(fading_max) >= 1.0 and float(fading_gain) >= 0.0):
+        raise ValueError(
+            f"fading_max, fading_gain: expected max >= 1 and gain >= 0, found {fading_max}, "
+            f"{fading_gain}"
+        )
 
     vec3, scalar = partial(_vec3, dtype=dtype), partial(_scalar, dtype=dtype)
     positive, rate = partial(_positive, dtype=dtype), partial(_rate, dtype=dtype)
@@ -229,4 +246,7 @@ def make_params(
         health_on=positive("health_on", health_on),
         health_nis_cap=positive("health_nis_cap", health_nis_cap),
         health_warmup=scalar("health_warmup", health_warmup),
+        fading_onset=scalar("fading_onset", fading_onset),
+        fading_gain=scalar("fading_gain", fading_gain),
+        fading_max=scalar("fading_max", fading_max),
     )

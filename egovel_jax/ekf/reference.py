@@ -210,6 +210,8 @@ class _ReferenceFilter:
             self.gross,
             self.episode,
             self.settled,
+            self.lag_avg,
+            self.last_u,
         ) = (np.array(x, dtype=bool if np.asarray(x).dtype == bool else f) for x in src)
         self.used = float(frames)
         self.src_trace = []
@@ -230,6 +232,7 @@ class _ReferenceFilter:
     def source_now(self) -> SourceState:
         arrays = (self.lam, self.nis_avg, self.healthy, self.offset, self.off_avg)
         arrays += (np.asarray(self.used, np.float64), self.gross, self.episode, self.settled)
+        arrays += (self.lag_avg, self.last_u)
         return SourceState(*(a.copy() for a in arrays))
 
     def nav_state(self):
@@ -300,6 +303,9 @@ class _ReferenceFilter:
         lam_hat = min(max(lam_hat, p["noise_scale_min"]), p["noise_scale_max"])
         self.nis_avg[i] = (1 - g) * self.nis_avg[i] + g * min(e_i, cap)
         self.lam[i] = (1 - beta) * self.lam[i] + beta * lam_hat
+        u = y[i] / math.sqrt(S[i, i])
+        self.lag_avg[i] = (1 - g) * self.lag_avg[i] + g * min(max(u * self.last_u[i], -cap), cap)
+        self.last_u[i] = u
         if self.healthy[i]:
             self.off_avg[i], self.offset[i], self.episode[i] = self.nis_avg[i], y[i], 0.0
             warm = self.used + 1 > p["health_warmup"]
@@ -345,6 +351,18 @@ class _ReferenceFilter:
         self.used += 1
         return Rk, _symmetric(HPH + Rk), usable, weight
 
+    def fade(self):
+        """The fading memory on P along each trusted axis, as explicit rank-one updates."""
+        p = self.p
+        H = measurement_jacobian_closed_form(_quat_to_matrix(self.q), self.v, self.R_IR, self.p_IR)
+        for i in range(3):
+            c = self.lag_avg[i] - p["fading_onset"]
+            alpha = min(1.0 + p["fading_gain"] * max(c, 0.0), p["fading_max"])
+            if not self.healthy[i] or alpha == 1.0:
+                continue
+            g = self.P @ H[i]
+            self.P = self.P + (alpha - 1.0) / float(H[i] @ g) * np.outer(g, g)
+
     def correct(self, z, y, Rk, S, prior, measure):
         """Apply the update's dx, reset the error (G) and return the frame's log-likelihood."""
         dx, P = _correct(self.kind, self.iterations, self.P, z, y, Rk, S, prior, measure)
@@ -369,6 +387,8 @@ class _ReferenceFilter:
         def measure(dx):
             return _measure(self.q, self.v, self.bg, gyro_r, self.R_IR, self.p_IR, dx)
 
+        if valid:
+            self.fade()
         try:
             prior = _prior(self.kind, self.ukf, self.P, measure)
         except np.linalg.LinAlgError:  # the unscented update needs a Cholesky factor of P

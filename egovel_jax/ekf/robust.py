@@ -9,7 +9,10 @@ or failing for a while. Per axis i of the measurement, with e_i = y_i^2 / S_ii:
 - a source-health state: the average of e_i with hysteresis and a failure-offset test, which
   stops using an axis that stays inconsistent and uses it again once it has come back
   (`update_source`); while one axis is grossly off, the frame is not used at all
-  (`usable_axes`).
+  (`usable_axes`);
+- a fading memory on P along each trusted axis (`fading_factors`), driven by the lag-1
+  products of the axis's normalised innovations: persistent innovations of one sign say the
+  state is off, which the noise scale alone would read as a noisier source.
 
 `SourceState` is carried by the filter's scan; `ROBUST_DEFAULTS` are the `make_params`
 settings that turn the rules on (the defaults of `make_params` leave them off: the paper's
@@ -37,6 +40,8 @@ __all__ = [
     "update_source",
     "usable_axes",
     "robust_factors",
+    "fading_factors",
+    "fade_covariance",
 ]
 
 #: chi2.ppf(0.99, 1): above it the robust update inflates an axis's variance.
@@ -62,6 +67,9 @@ ROBUST_DEFAULTS = {
     "health_on": 2.5,
     "health_nis_cap": 20.0,
     "health_warmup": 10.0,
+    "fading_onset": 0.5,
+    "fading_gain": 1.0,
+    "fading_max": 10.0,
 }
 
 
@@ -91,6 +99,10 @@ class SourceState(NamedTuple):
             the offset is held: later P grows with dead reckoning and any offset would pass.
         frames: () the number of frames used so far (the health rules start after
             `health_warmup` of them: a filter started from the data first has to converge).
+        lag_average: (3,) c_i, the health-rate average of u_i,t u_i,t-1, the lag-1 products
+            of the normalised innovations u_i = y_i / sqrt(S_ii) (0 for white innovations,
+            about e_i for an offset that persists), each product capped at `health_nis_cap`.
+        last_normalised: (3,) u_i of the last used frame.
     """
 
     noise_scale: Array
@@ -102,6 +114,8 @@ class SourceState(NamedTuple):
     gross: Array
     episode: Array
     settled: Array
+    lag_average: Array
+    last_normalised: Array
 
 
 def initial_source_state(dtype=None) -> SourceState:
@@ -118,6 +132,8 @@ def initial_source_state(dtype=None) -> SourceState:
         gross=jnp.zeros((3,), bool),
         episode=jnp.zeros((3,), dtype),
         settled=jnp.zeros((3,), bool),
+        lag_average=jnp.zeros((3,), dtype),
+        last_normalised=jnp.zeros((3,), dtype),
     )
 
 
@@ -175,6 +191,10 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
     # Trust that returns restarts the health average at most at `health_on`: the drift that
     # made m large is what the first updates take out.
     m = jnp.where(~trusted & healthy, jnp.minimum(m, params.health_on), m)
+    u = y / jnp.sqrt(s_diag)
+    lag = (1.0 - gamma) * source.lag_average + gamma * jnp.clip(
+        u * source.last_normalised, -cap, cap
+    )
     new = SourceState(
         noise_scale=lam,
         nis_average=m,
@@ -185,6 +205,8 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
         gross=gross,
         episode=jnp.where(healthy, 0.0, episode),
         settled=settled & ~healthy,
+        lag_average=lag,
+        last_normalised=u,
     )
     return jax.tree_util.tree_map(lambda n, o: jnp.where(use, n, o), new, source)
 
@@ -215,3 +237,35 @@ def robust_factors(params, e, trusted, use):
     weight = jnp.where(use, jnp.maximum(1.0, e / params.robust_threshold), 1.0)
     factor = jnp.sqrt(weight) * jnp.where(trusted | ~use, 1.0, DISTRUST_SIGMA)
     return weight, factor
+
+
+def fading_factors(params, source: SourceState):
+    """(3,) alpha_i = min(1 + g max(0, c_i - c_0), alpha_max) on each trusted axis, 1 elsewhere.
+
+    Covariance matching (`update_source`) explains every innovation excess as source noise.
+    When the state is what is off (a filter that followed a source's excursion, or drifted
+    while an axis was inconsistent), the innovations persist with one sign, lambda grows,
+    the pull back weakens, and the filter stays off while the source is right again
+    (docs/fusion.md, "The foreign ride's miss"). A filter whose model is right has white
+    innovations: E[u_t u_t-1] = 0 (Kalman; Mehra 1970), so c_i > 0 measures how much of the
+    excess is the state's. Scaling P along that axis (a fading memory, Fagin 1964; here per
+    axis) lets the next frames correct the state; once they have, the innovations are white
+    again and alpha returns to 1. A source whose own errors persist also makes c_i > 0; the
+    filter then follows it more closely, which is never worse than the source.
+    """
+    a = 1.0 + params.fading_gain * jnp.maximum(source.lag_average - params.fading_onset, 0.0)
+    return jnp.where(source.healthy, jnp.minimum(a, params.fading_max), 1.0)
+
+
+def fade_covariance(P, H, alpha):
+    """P + sum_i (alpha_i - 1) (P h_i)(P h_i)^T / (h_i^T P h_i), h_i = H[i] (applied in turn).
+
+    A rank-one inflation per axis: h_i^T P h_i becomes alpha_i h_i^T P h_i, every direction
+    of the error state uncorrelated with axis i keeps its variance, and alpha_i = 1 leaves P
+    exactly as it was.
+    """
+    for i in range(H.shape[0]):
+        g = P @ H[i]
+        s = jnp.maximum(H[i] @ g, jnp.finfo(P.dtype).tiny)
+        P = P + ((alpha[i] - 1.0) / s) * jnp.outer(g, g)
+    return P

@@ -50,7 +50,14 @@ from egovel_jax.ekf.model import (
     reset_covariance,
 )
 from egovel_jax.ekf.params import FilterParams
-from egovel_jax.ekf.robust import SourceState, robust_factors, update_source, usable_axes
+from egovel_jax.ekf.robust import (
+    SourceState,
+    fade_covariance,
+    fading_factors,
+    robust_factors,
+    update_source,
+    usable_axes,
+)
 
 __all__ = [
     "UPDATES",
@@ -258,6 +265,10 @@ def radar_update(
     """
     z, valid, R_nom, R_k = _frame_noise(params, frame, source)
     gyro = frame[3]
+    # The fading memory (`robust.fading_factors`) acts on a frame that can be used; P's growth
+    # by it is kept, as dead reckoning's is, whether or not the frame is then applied.
+    _, H_fade = measurement_and_jacobian(params, state, gyro)
+    P = jnp.where(valid, fade_covariance(P, H_fade, fading_factors(params, source)), P)
     if config.kind == "ukf":
         prior = _unscented_prior(params, state, P, gyro, config)
     else:
