@@ -178,24 +178,6 @@ class RunConfig:
     train: TrainConfig
     cube: CubeConfig = CubeConfig()
 
-    def __post_init__(self):
-        if self.model.input_phase != "relative":
-            return
-        # The reference is each range group's first channel: it has to be the azimuth row.
-        if self.cube.angle_mode != "beams" or self.model.beam_groups != self.cube.beam_groups:
-            raise ValueError(
-                f"run config {self.name!r}: model.input_phase='relative' references each range "
-                f"group's {self.model.beam_groups} beam groups (model.beam_groups) to its "
-                f"azimuth row; the cube (angle_mode {self.cube.angle_mode!r}) has "
-                f"{self.cube.beam_groups} channels per range group"
-            )
-        if self.train.augment_range_phase:
-            raise ValueError(
-                f"run config {self.name!r}: train.augment_range_phase rotates every channel "
-                "by its own phase and would randomise the phase differences that "
-                "model.input_phase='relative' feeds the network; turn one of them off"
-            )
-
     def to_dict(self) -> dict[str, Any]:
         return {
             "name": self.name,

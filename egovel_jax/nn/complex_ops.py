@@ -86,31 +86,6 @@ def frame_normalise(cube: jax.Array, tiny: float = 1e-30) -> jax.Array:
     return cube / rms.astype(cube.dtype)[:, None, None, None]
 
 
-def relative_phase(cube: jax.Array, groups: int, eps: float = 1e-12) -> jax.Array:
-    """Each range group's beam groups referenced to the phase of its first (the azimuth row).
-
-    `out[b, r G + g] = S[b, r G + g] * conj(S[b, r G]) / |S[b, r G]|` for channels laid out
-    range-group-major (`radar.cube`, beams mode): the row becomes its magnitude and each
-    elevation beam keeps its magnitude and gets its phase difference to the row. A phase
-    common to a range group's channels (the scatterers' range phase, a global phase) cancels
-    exactly; the difference between the elevated TX rows and the azimuth row, which moves
-    with a scatterer's elevation inside a beam (monopulse), is kept. A zero reference cell
-    (padding) references nothing: its groups pass unchanged.
-
-    cube: (batch, range_groups * groups, doppler, angle) complex.
-    """
-    b, c, d, a = cube.shape
-    if c % groups:
-        raise ValueError(f"relative_phase: {c} channels do not split into groups of {groups}")
-    x = cube.reshape(b, c // groups, groups, d, a)
-    ref = x[:, :, :1]
-    m2 = jnp.square(ref.real) + jnp.square(ref.imag)
-    ok = m2 > eps
-    m = jnp.sqrt(jnp.where(ok, m2, jnp.ones_like(m2)))
-    unit = to_complex(jnp.where(ok, ref.real / m, 1.0), jnp.where(ok, -ref.imag / m, 0.0))
-    return (x * unit.astype(cube.dtype)).reshape(b, c, d, a)
-
-
 def crelu(z: jax.Array) -> jax.Array:
     """CReLU (Trabelsi et al. 2018): `ReLU(re z) + j ReLU(im z)`."""
     return to_complex(jax.nn.relu(z.real), jax.nn.relu(z.imag))

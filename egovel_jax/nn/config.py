@@ -26,7 +26,7 @@ from .complex_ops import PADDING_MODES
 
 INPUT_COMPRESSIONS = ("log", "none")
 INPUT_NORMALISATIONS = ("frame", "dataset")
-INPUT_PHASES = ("keep", "drop", "relative")
+INPUT_PHASES = ("keep", "drop")
 
 
 def _tuple2(name: str, value: Any) -> tuple[int, int]:
@@ -76,13 +76,6 @@ class ModelConfig:
             turned the array and TDM phases into magnitudes, a cell's remaining phase is its
             scatterers' range phase, which carries no ego-velocity; "drop" makes the output
             exactly invariant to it. Runs saved before the field existed read as "keep".
-            "relative" keeps what "drop" throws away with the range phase: every beam group
-            of a range group is referenced to the phase of its first group, the azimuth row
-            (`complex_ops.relative_phase`), so the row becomes its magnitude and each
-            elevation beam carries its phase difference to the row, the elevation monopulse,
-            while the output stays exactly invariant to the cell's common (range) phase.
-        beam_groups: channels per range group of the input, `CubeConfig.beam_groups` (the
-            azimuth row, then the elevation beams); read only by `input_phase="relative"`.
         compression_floor, compression_scale: `log_compress`'s floor (in normalised input units:
             1 is the frame's RMS under "frame", where the median cell is ~0.6; under "dataset"
             the median cell is ~0.01) and scale.
@@ -117,7 +110,6 @@ class ModelConfig:
     input_compression: str = "log"
     input_normalisation: str = "frame"
     input_phase: str = "keep"
-    beam_groups: int = 4
     compression_floor: float = 0.5
     compression_scale: float = 0.5
     head_init_scale: float = 0.1
@@ -136,7 +128,6 @@ class ModelConfig:
             )
         object.__setattr__(self, "padding", (str(padding[0]), str(padding[1])))
         positive = ("num_blocks", "block_channels", "extractor_channels", "head_channels")
-        positive += ("beam_groups",)
         for f in positive + ("attention_reduction",):
             if int(getattr(self, f)) < 1:
                 raise ValueError(f"ModelConfig.{f} must be >= 1, got {getattr(self, f)}")

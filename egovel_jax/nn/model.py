@@ -103,8 +103,6 @@ class CVRDCNet(nnx.Module):
             )
         if self.config.input_phase == "drop":
             cube = cops.to_complex(cops.safe_abs(cube), jnp.zeros(cube.shape, cube.real.dtype))
-        elif self.config.input_phase == "relative":
-            cube = cops.relative_phase(cube, self.config.beam_groups)
         x = jnp.transpose(cube, (0, 2, 3, 1))  # range bins become the channel axis
         for i in range(self.config.num_blocks):
             x = getattr(self, f"block{i}")(x, train=train, sample_weight=sample_weight)
