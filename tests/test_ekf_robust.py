@@ -15,6 +15,7 @@ from test_ekf_trajectory import NOISE, filter_params, radar_readings, simulate
 
 from egovel_jax import ekf
 from egovel_jax.ekf.reference import run_filter_reference
+from egovel_jax.ekf.robust import fade_covariance, fading_factors
 
 STEPS = 88
 DURATION = 20.0
@@ -154,8 +155,6 @@ def test_gradient_of_the_robust_filter_is_finite(seq):
 def test_fade_covariance_is_a_rank_one_inflation_per_axis(rng, x64):
     """`fade_covariance` against its definition: h_i^T P h_i scales by alpha_i, a direction
     uncorrelated with axis i keeps its variance, and alpha = 1 leaves P bit for bit."""
-    from egovel_jax.ekf.robust import fade_covariance
-
     A = rng.standard_normal((12, 12))
     P = A @ A.T + 0.1 * np.eye(12)
     H = rng.standard_normal((3, 12))
@@ -176,8 +175,6 @@ def test_white_innovations_leave_the_fading_off(seq):
     """An honest source (sigma 0.05 claimed as such): the lag-1 average of its normalised
     innovations stays near 0, and P is faded on few frames; an offset that persists (the
     state off by 0.5 m/s, the source right) turns it on."""
-    from egovel_jax.ekf.robust import fading_factors
-
     params = _robust()
     out = RUN(params, _inputs(seq, seq.z, seq.radar_cov), _init(seq))
     lag = np.asarray(out.radar_source.lag_average)

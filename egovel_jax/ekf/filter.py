@@ -73,7 +73,9 @@ Robust fusion (off by default; `ROBUST_DEFAULTS` turns it on, docs/fusion.md)
     Per measurement axis i, with e_i = y_i^2 / S_ii: a Huber inflation of the axis's variance
     by max(1, e_i / c), an online variance scale lambda_i by covariance matching, and a source
     health state (average of e_i with hysteresis and a failure-offset test) that stops using an
-    axis that stays inconsistent and uses it again once it has come back (`egovel_jax.ekf.robust`).
+    axis that stays inconsistent and uses it again once it has come back, and a fading memory
+    on P along an axis whose normalised innovations persist with one sign (the state, not the
+    source, is off) (`egovel_jax.ekf.robust`).
     The state of these rules (`SourceState`) is carried by the scan and returned in
     `FilterOutputs.final.source`.
 

@@ -133,8 +133,8 @@ class _Prior(NamedTuple):
     ok: Array  # () bool, the moments could be formed (the UKF needs a Cholesky factor of P)
 
 
-def _linearised_prior(params, state, P, gyro) -> _Prior:
-    predicted, H = measurement_and_jacobian(params, state, gyro)
+def _linearised_prior(predicted, H, P) -> _Prior:
+    """The prior of h(x^-) = `predicted` with H = dh/dx there (`measurement_and_jacobian`)."""
     PHt = _mm(P, _t(H))  # (12, 3)
     return _Prior(predicted, PHt, _sym(_mm(H, PHt)), H, jnp.ones((), bool))
 
@@ -261,18 +261,20 @@ def radar_update(
     NIS > `gate_threshold`. Per axis, the Huber weight w_i = max(1, e_i / c), e_i = y_i^2 / S_ii,
     and a distrusted axis (`robust.update_source`) gets sigma x 1e3: the update then uses
     R = D' R_k D', D' = diag(sqrt(w_i) * (1 or 1e3)). A frame whose every axis is distrusted
-    is "rejected" (not applied).
+    is "rejected" (not applied). Before all of it, a valid frame's P is faded along each
+    trusted axis (`robust.fade_covariance`; alpha = 1, P unchanged, in the plain filter).
     """
     z, valid, R_nom, R_k = _frame_noise(params, frame, source)
     gyro = frame[3]
+    # One h(x^-) and H for the fading and the linearised prior (the state is the same).
+    predicted, H = measurement_and_jacobian(params, state, gyro)
     # The fading memory (`robust.fading_factors`) acts on a frame that can be used; P's growth
     # by it is kept, as dead reckoning's is, whether or not the frame is then applied.
-    _, H_fade = measurement_and_jacobian(params, state, gyro)
-    P = jnp.where(valid, fade_covariance(P, H_fade, fading_factors(params, source)), P)
+    P = jnp.where(valid, fade_covariance(P, H, fading_factors(params, source)), P)
     if config.kind == "ukf":
         prior = _unscented_prior(params, state, P, gyro, config)
     else:
-        prior = _linearised_prior(params, state, P, gyro)
+        prior = _linearised_prior(predicted, H, P)
     z = jnp.where(valid, z, prior.predicted)
     y = z - prior.predicted
     S = _sym(prior.meas_cov + R_k)
