@@ -11,7 +11,11 @@ the radar stamps in the radar frame:
   through the per-axis map learned through the filter (`egovel_jax.sigma_calibration`);
 - with `classical=True`: `doppler_lsq` (CFAR point cloud -> REVE RANSAC-LSQ, its covariance
   from the residuals; failed frames are NaN, scored as missing) and `doppler_lsq_ekf` (the same
-  EKF fed those velocities and covariances, RIO-like).
+  EKF fed those velocities and covariances, RIO-like);
+- with `classical=True` too: `cvrdcnet_lsq` (the same point clouds, each point's Doppler wrap
+  chosen by the network's velocity where that keeps at least as many inliers as the detector's
+  wrap test, `baselines.guided_doppler_lsq`) and `cvrdcnet_lsq_ekf` (the EKF fed it). The
+  network resolves the aliasing, the Doppler fit gives the precision.
 
 The filter starts from the data alone by default (`FuseConfig.init = "data"`: attitude from the
 accelerometer, velocity from the first second of measurements) or, behind
@@ -57,6 +61,8 @@ DATA_INIT_TILT_STD = 0.03
 FILTER_METHODS = ("imu_only", "cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma")
 METHODS = ("cvrdcnet", *FILTER_METHODS)
 CLASSICAL_METHODS = ("doppler_lsq", "doppler_lsq_ekf")
+#: Doppler LSQ unfolded by the network's velocity, alone and fused (with `classical`).
+GUIDED_METHODS = ("cvrdcnet_lsq", "cvrdcnet_lsq_ekf")
 #: Lower bound of the online noise scale lambda of `cvrdcnet_ekf_vm` (the robust rules' is 1/4).
 #: Its fixed R is one number for every frame: the validation MSE times the correlation-time
 #: inflation (sigma x 0.89 m/s for a network whose validation MAE is 0.35), so on a sequence
@@ -80,6 +86,7 @@ FUSED_INPUTS = {
     "cvrdcnet_ekf_vm_sigma": "cvrdcnet",
     CALIBRATED_METHOD: "cvrdcnet",
     "doppler_lsq_ekf": "doppler_lsq",
+    "cvrdcnet_lsq_ekf": "cvrdcnet_lsq",
 }
 
 
@@ -527,6 +534,7 @@ def run_methods(
     noise: SourceNoise = DEFAULT_NOISE,
     reports: dict | None = None,
     sigma_map=None,
+    guided: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, MethodEstimate]:
     """Run the filter variants and assemble every method's estimates.
 
@@ -542,7 +550,13 @@ def run_methods(
         reports: if given, filled with each filter method's `_filter_report`.
         sigma_map: the run's `sigma_calibration.SigmaMap`, to add `cvrdcnet_ekf_vm_sigma_cal`
             (the network's Sigma through the map, scale 1).
+        guided: (mean, cov) of Doppler LSQ unfolded by the network (`doppler_lsq_predictions`
+            with a prior), to add `cvrdcnet_lsq` and `cvrdcnet_lsq_ekf`; needs `classical`.
+            The same estimator on the same clouds, so Doppler LSQ's calibration and
+            correlation time apply to it.
     """
+    if guided is not None and classical is None:
+        raise ValueError("guided: the network-unfolded Doppler LSQ comes with `classical`")
     reports = {} if reports is None else reports
     problem = filter_problem(seq, net_mean, net_cov, cfg, noise)
     params, runs = _network_methods(seq, problem, cfg, noise, sigma_map)
@@ -554,24 +568,29 @@ def run_methods(
             seq, problem, classical, cfg, noise, (net_mean, net_cov)
         )
         params["doppler_lsq_ekf"], runs["doppler_lsq_ekf"] = lsq_params, lsq_inputs
+    if guided is not None:
+        guided = (guided[0], noise.calibrate_lsq(guided[1]))
+        g_params, g_inputs, _, _ = _classical_method(
+            seq, problem, guided, cfg, noise, (net_mean, net_cov)
+        )
+        params["cvrdcnet_lsq_ekf"], runs["cvrdcnet_lsq_ekf"] = g_params, g_inputs
     reports["init_source"] = start_source
     reports["init_velocity_std"] = float(np.sqrt(np.asarray(init.P)[3, 3]))
     estimates = _run_filters(seq, params, runs, init, cfg, truth, reports)
     estimates["cvrdcnet"] = _network_alone(
         seq, net_mean, net_cov, problem.valid, estimates["cvrdcnet_ekf_vm"], truth
     )
-    if classical is not None:
-        ref = estimates["cvrdcnet_ekf_vm"]
-        mean, cov = classical
-        estimates["doppler_lsq"] = MethodEstimate(
-            mean,
-            cov,
-            ref.radar_position * np.nan,
-            ref.radar_quaternion_xyzw,
-            _nees(mean, cov, truth),
-        )
+    ref = estimates["cvrdcnet_ekf_vm"]
+    for name, pair in (("doppler_lsq", classical), ("cvrdcnet_lsq", guided)):
+        if pair is not None:  # no trajectory of its own: an instantaneous estimate
+            mean, cov = pair
+            estimates[name] = MethodEstimate(
+                mean, cov, ref.radar_position * np.nan, ref.radar_quaternion_xyzw,
+                _nees(mean, cov, truth),
+            )  # fmt: skip
     order = METHODS + ((CALIBRATED_METHOD,) if sigma_map is not None else ())
     order += CLASSICAL_METHODS if classical is not None else ()
+    order += GUIDED_METHODS if guided is not None else ()
     return {m: estimates[m] for m in order}
 
 
@@ -624,7 +643,8 @@ def fuse_sequence(
     """Run every method on one sequence and (if `out_dir`) write the outputs.
 
     Args:
-        classical: also run `doppler_lsq` and `doppler_lsq_ekf` (as `experiments.evaluate`).
+        classical: also run `doppler_lsq`, `doppler_lsq_ekf`, `cvrdcnet_lsq` and
+            `cvrdcnet_lsq_ekf` (as `experiments.evaluate`).
     """
     seq = coloradar.open_sequence(sequence)
     model = load_trained_model(run_dir)
@@ -634,13 +654,18 @@ def fuse_sequence(
     net_mean, net_cov = network_predictions(
         seq, model, batch_size=cfg.batch_size, progress=progress
     )
-    lsq = doppler_lsq_predictions(seq, progress=progress) if classical else None
+    lsq = (
+        doppler_lsq_predictions(seq, velocity_prior=net_mean, progress=progress)
+        if classical
+        else {}
+    )
     noise = SourceNoise.load(run_dir)
     reports: dict = {}
     sigma_map = sigma_calibration.load(run_dir)
     estimates = run_methods(
-        seq, net_mean, net_cov, truth, cfg, lsq, noise, reports, sigma_map=sigma_map
-    )
+        seq, net_mean, net_cov, truth, cfg, lsq.get("doppler_lsq"), noise, reports,
+        sigma_map=sigma_map, guided=lsq.get("cvrdcnet_lsq"),
+    )  # fmt: skip
     gt_p, gt_q = _radar_truth_trajectory(seq, seq.radar_timestamps)
     summary = {
         "sequence": seq.name,

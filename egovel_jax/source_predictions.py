@@ -2,7 +2,8 @@
 
 `network_predictions` runs CV-RDCNet on every frame with the run's own cube config and
 normalisation; `doppler_lsq_predictions` runs the classical path (CFAR/DoA point cloud ->
-REVE-style RANSAC-LSQ, unfolded by the detector's wrap test). `egovel_jax.fusion` feeds both to
+REVE-style RANSAC-LSQ, unfolded by the detector's wrap test) and, given the network's velocity,
+the same clouds unfolded by it. `egovel_jax.fusion` feeds both to
 the filter; `egovel_jax.sigma_calibration` and `experiments.tune_filter` use the network's.
 """
 
@@ -46,29 +47,51 @@ def network_predictions(
 
 
 def doppler_lsq_predictions(
-    seq: coloradar.Sequence, *, batch_size: int = 8, seed: int = 0, progress: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
+    seq: coloradar.Sequence,
+    *,
+    velocity_prior: np.ndarray | None = None,
+    batch_size: int = 8,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """The classical estimate per frame: CFAR/DoA point cloud -> REVE RANSAC-LSQ.
 
+    Args:
+        velocity_prior: (N, 3) m/s per frame (the network's mean), to add the same clouds
+            unfolded by it (`baselines.guided_doppler_lsq`, "inliers" rule); NaN rows: none.
+
     Returns:
-        mean (N, 3) and covariance (N, 3, 3), NaN where the estimator reports failure.
+        {"doppler_lsq": (mean (N, 3), cov (N, 3, 3))} and, with a prior, "cvrdcnet_lsq" the
+        same for the guided unfolding; NaN where the estimator reports failure.
     """
-    from .baselines import detector_config, doppler_lsq
+    from .baselines import detector_config, doppler_lsq, guided_doppler_lsq
     from .radar import make_detector
 
+    if velocity_prior is not None and np.shape(velocity_prior) != (seq.num_frames, 3):
+        raise ValueError(
+            f"velocity_prior: expected ({seq.num_frames}, 3) for {seq.name}, found "
+            f"{np.shape(velocity_prior)}"
+        )
     detector = make_detector(seq.calib)
     config = detector_config(float(detector.prep.velocity_period))
     key = jax.random.key(seed)
-    means, covs = [], []
+    out: dict[str, tuple[list, list]] = {"doppler_lsq": ([], [])}
+    if velocity_prior is not None:
+        out["cvrdcnet_lsq"] = ([], [])
     bar = tqdm(
         total=seq.num_frames, desc=f"doppler_lsq {seq.name}", unit="frame", disable=not progress
     )
     for idx in row_batches(np.arange(seq.num_frames), batch_size):
         adc = np.stack([seq.adc_frame_raw(i) for i in idx])
         key, sub = jax.random.split(key)
-        est = doppler_lsq(detector(adc), sub, config)
-        means.append(np.asarray(est.velocity, np.float64))
-        covs.append(np.asarray(est.covariance, np.float64))
+        cloud = detector(adc)
+        estimates = {"doppler_lsq": doppler_lsq(cloud, sub, config)}
+        if velocity_prior is not None:
+            prior = np.asarray(velocity_prior, np.float32)[idx]
+            estimates["cvrdcnet_lsq"] = guided_doppler_lsq(cloud, sub, prior, config)
+        for name, est in estimates.items():
+            out[name][0].append(np.asarray(est.velocity, np.float64))
+            out[name][1].append(np.asarray(est.covariance, np.float64))
         bar.update(len(idx))
     bar.close()
-    return np.concatenate(means), np.concatenate(covs)
+    return {name: (np.concatenate(m), np.concatenate(c)) for name, (m, c) in out.items()}

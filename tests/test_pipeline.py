@@ -19,6 +19,7 @@ from egovel_jax.fusion import (
     CALIBRATED_METHOD,
     CLASSICAL_METHODS,
     FILTER_METHODS,
+    GUIDED_METHODS,
     METHODS,
 )
 from egovel_jax.fusion_outputs import format_table
@@ -75,7 +76,7 @@ def pipeline(tmp_path_factory):
     return summary, out, root
 
 
-ALL = (*METHODS, CALIBRATED_METHOD, *CLASSICAL_METHODS)  # the run has a sigma map
+ALL = (*METHODS, CALIBRATED_METHOD, *CLASSICAL_METHODS, *GUIDED_METHODS)  # with a sigma map
 
 
 def test_fuse_outputs(pipeline):
@@ -85,12 +86,12 @@ def test_fuse_outputs(pipeline):
     assert summary["sequence"] == "outdoors_run0" and summary["source"] == "sim"
     assert summary["frames"] == 15 and summary["target_source"] == "truth"
     assert list(summary["methods"]) == list(ALL)
-    for name in (*FILTER_METHODS, "cvrdcnet", "doppler_lsq_ekf"):
+    for name in (*FILTER_METHODS, "cvrdcnet", "doppler_lsq_ekf", *GUIDED_METHODS):
         m = summary["methods"][name]
         assert all(np.isfinite(m["mae"])) and all(np.isfinite(m["mse"])) and "nll" in m
     for f in ("velocity.png", "network_sigma.png", "nees.png", "calibration.png"):
         assert (d / f).stat().st_size > 10_000
-    for name in (*METHODS, "doppler_lsq_ekf", "groundtruth"):
+    for name in (*METHODS, "doppler_lsq_ekf", "cvrdcnet_lsq_ekf", "groundtruth"):
         tum = np.loadtxt(d / "trajectories" / f"{name}.tum")
         assert tum.shape == (15, 8)
         np.testing.assert_allclose(np.linalg.norm(tum[:, 4:], axis=1), 1.0, atol=1e-5)
@@ -199,10 +200,13 @@ def test_classical_methods_are_accurate_against_the_simulator_truth(pipeline):
     m = summary["sequences"]["outdoors_run0"]["methods"]
     assert np.all(np.asarray(m["doppler_lsq"]["mae"]) < 0.06), m["doppler_lsq"]["mae"]
     assert np.all(np.asarray(m["doppler_lsq_ekf"]["mae"]) < 0.04), m["doppler_lsq_ekf"]["mae"]
+    # unfolded by an untrained network: where its wraps lose inliers the detector's are kept
+    assert np.all(np.asarray(m["cvrdcnet_lsq"]["mae"]) < 0.06), m["cvrdcnet_lsq"]["mae"]
+    assert np.all(np.asarray(m["cvrdcnet_lsq_ekf"]["mae"]) < 0.04), m["cvrdcnet_lsq_ekf"]["mae"]
 
 
 def test_fusion_never_hurts(pipeline):
-    """doppler_lsq_ekf per axis <= 1.1 x min(doppler_lsq, imu_only) + 0.02 m/s.
+    """doppler_lsq_ekf and cvrdcnet_lsq_ekf per axis <= 1.1 x min(input, imu_only) + 0.02.
 
     The tiny network here is untrained and the run 3 s long, so the filter started from its
     first second cannot yet have converged; the network methods are checked on 24 s runs in
@@ -211,19 +215,20 @@ def test_fusion_never_hurts(pipeline):
     summary, out, _ = pipeline
     m = summary["sequences"]["outdoors_run0"]["methods"]
     imu = np.asarray(m["imu_only"]["mae"])
-    for fused, source in (("doppler_lsq_ekf", "doppler_lsq"),):
+    for fused, source in (("doppler_lsq_ekf", "doppler_lsq"), ("cvrdcnet_lsq_ekf", "cvrdcnet_lsq")):
         bound = 1.1 * np.minimum(np.asarray(m[source]["mae"]), imu) + 0.02
         assert np.all(np.asarray(m[fused]["mae"]) <= bound), (fused, m[fused]["mae"], bound)
 
 
 def test_the_fusion_bound_is_reported_as_recomputed_here(pipeline):
-    """fuse.json, summary.json and table.md report the bound of every fused method (four here:
+    """fuse.json, summary.json and table.md report the bound of every fused method (five here:
     the run has a sigma map and the classical methods ran), and it agrees with a recomputation."""
     summary, out, _ = pipeline
     seq = summary["sequences"]["outdoors_run0"]
     m, reported = seq["methods"], seq["fusion_bound"]
     imu = np.asarray(m["imu_only"]["mae"])
-    inputs = {"doppler_lsq_ekf": "doppler_lsq"} | {f: "cvrdcnet" for f in ALL if "_ekf_vm" in f}
+    inputs = {"doppler_lsq_ekf": "doppler_lsq", "cvrdcnet_lsq_ekf": "cvrdcnet_lsq"}
+    inputs |= {f: "cvrdcnet" for f in ALL if "_ekf_vm" in f}
     within = 0
     for fused, source in inputs.items():
         bound = 1.1 * np.minimum(np.asarray(m[source]["mae"]), imu) + 0.02
@@ -231,11 +236,11 @@ def test_the_fusion_bound_is_reported_as_recomputed_here(pipeline):
         np.testing.assert_allclose(reported["methods"][fused]["bound"], bound)
         assert reported["methods"][fused]["within"] == ok.tolist()
         within += int(ok.sum())
-    assert (reported["cases"], reported["within"]) == (12, within)
+    assert (reported["cases"], reported["within"]) == (15, within)
     total = summary["fusion_bound"]
-    assert (total["cases"], total["within"], len(total["misses"])) == (12, within, 12 - within)
+    assert (total["cases"], total["within"], len(total["misses"])) == (15, within, 15 - within)
     assert json.loads((out / "outdoors_run0" / "fuse.json").read_text())["fusion_bound"] == reported
-    assert f"{within} of 12 method-axis cases" in (out / "table.md").read_text()
+    assert f"{within} of 15 method-axis cases" in (out / "table.md").read_text()
 
 
 def test_sigma_map_is_stored_with_the_run_and_fused(pipeline):

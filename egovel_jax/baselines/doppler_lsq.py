@@ -471,3 +471,67 @@ def doppler_lsq(
         config = dataclasses.replace(config, unwrap="none", velocity_period=None)
     out = _estimate_batch(frames, keys, config)
     return jax.tree_util.tree_map(lambda a: a[0], out) if single else out
+
+
+#: `guided_doppler_lsq`'s rules for choosing between its two unfoldings.
+GUIDED_SELECT = ("prior", "inliers")
+
+
+def guided_doppler_lsq(
+    cloud: PointCloud,
+    key: jax.Array,
+    velocity_prior,
+    config: DopplerLsqConfig,
+    select: str = "inliers",
+) -> EgoVelocityEstimate:
+    """Doppler LSQ on radial speeds unfolded by a velocity prior (e.g. the network's estimate).
+
+    The detector's TDM wrap test picks each point's wrap count from the phase of a handful of
+    redundant element pairs; at low SNR it misfires (on the simulated walks, where nothing
+    wraps, 9-16 % of the points get k != 0). A prior velocity v_p within half a velocity
+    period of the truth along each direction (|u^T (v_p - v)| < v_max, about 2 m/s) gives
+    every static point its right wrap,
+
+        k_i = round((-u_i^T v_p - v_r,i) / (2 v_max)),
+
+    which is `doppler_lsq`'s "prior" unfolding. The prior only chooses wraps: the velocity is
+    still the least-squares fit of the unfolded radial speeds, so its precision is Doppler
+    LSQ's (cm/s), not the prior's.
+
+    Args:
+        cloud: point cloud, fields (N,) or (B, N).
+        key: PRNG key (the same RANSAC draws serve both unfoldings).
+        velocity_prior: (3,) or (B, 3) m/s in the sensor frame; a NaN row (no prior for that
+            frame) leaves the detector's unfolding.
+        config: a configuration with `velocity_period` (`detector_config`); its `unwrap` is
+            ignored.
+        select: "prior": always the prior's unfolding (where the prior is finite);
+            "inliers": per frame, the one of the two unfoldings (the prior's, the detector's
+            wrap test) whose fit keeps more inliers, the prior's on a tie, so that a prior that
+            is off by more than v_max along some directions cannot do worse than the detector.
+
+    Returns:
+        `EgoVelocityEstimate` of the chosen unfolding per frame.
+    """
+    if select not in GUIDED_SELECT:
+        raise ValueError(f"select: expected one of {GUIDED_SELECT}, found {select!r}")
+    if config.velocity_period is None:
+        raise ValueError("config.velocity_period: guided_doppler_lsq needs the radar's 2 v_max")
+    prior = jnp.asarray(velocity_prior, jnp.float32)
+    usable = jnp.all(jnp.isfinite(prior), axis=-1)
+    detected = doppler_lsq(cloud, key, dataclasses.replace(config, unwrap="detection"))
+    guided = doppler_lsq(
+        cloud,
+        key,
+        dataclasses.replace(config, unwrap="prior"),
+        velocity_prior=jnp.where(usable[..., None], prior, 0.0),
+    )
+    take = usable & guided.valid
+    if select == "inliers":
+        take &= ~detected.valid | (guided.num_inliers >= detected.num_inliers)
+
+    def pick(g, d):
+        t = take.reshape(take.shape + (1,) * (g.ndim - take.ndim))
+        return jnp.where(t, g, d)
+
+    return jax.tree_util.tree_map(pick, guided, detected)
