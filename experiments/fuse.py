@@ -1,11 +1,14 @@
 """Fuse one sequence: network on every frame, the EKF variants, metrics, plots.
 
     python -m experiments.fuse --seq outdoor0 [--out results/fuse] [--checkpoint runs/cpu]
+        [--classical]
 
 `--seq` takes a short or full Coloradar name (`outdoor0`, `longboard_run2`) or a path to any
 folder in the Coloradar layout. A known name found nowhere is simulated first (into data/sim).
 Writes OUT/<sequence>/{fuse.json, estimates.csv, *.png, trajectories/*.tum} and prints the
-MSE/MAE table.
+MSE/MAE table. `--classical` adds Doppler LSQ alone and fused, and the same point clouds
+unfolded by the network's velocity (`cvrdcnet_lsq`, `cvrdcnet_lsq_ekf`), as `experiments.evaluate`
+runs them.
 """
 
 from __future__ import annotations
@@ -34,12 +37,20 @@ class FuseArgs:
     checkpoint: Path = Path("runs/cpu")
     fuse: FuseConfig = FuseConfig()
     progress: bool = True
+    classical: bool = False
 
 
 def run(args: FuseArgs):
     require_checkpoint(args.checkpoint)
     ensure_sequence(args.seq)
-    res = fuse_sequence(args.seq, args.checkpoint, args.out, args.fuse, progress=args.progress)
+    res = fuse_sequence(
+        args.seq,
+        args.checkpoint,
+        args.out,
+        args.fuse,
+        classical=args.classical,
+        progress=args.progress,
+    )
     print(format_table(res.summary))
     print(f"wrote {args.out / res.sequence}")
     return res
@@ -65,6 +76,11 @@ def main(argv=None) -> int:
         default=None,
         help="m/s, the fixed R of cvrdcnet_ekf_vm (default: from the run's validation residuals)",
     )
+    p.add_argument(
+        "--classical",
+        action="store_true",
+        help="also run doppler_lsq, doppler_lsq_ekf, cvrdcnet_lsq and cvrdcnet_lsq_ekf",
+    )
     add_filter_arguments(p)
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
@@ -77,6 +93,7 @@ def main(argv=None) -> int:
                 a.checkpoint,
                 filter_config(a, fixed_sigma=a.fixed_sigma),
                 a.progress,
+                a.classical,
             )
         )
     )

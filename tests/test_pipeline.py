@@ -280,3 +280,15 @@ def test_source_noise_is_fitted_and_reported(pipeline):
     assert np.all(np.asarray(noise.lsq_correlation_time) >= 0)
     assert fuse["config"]["correlated_noise"] == "network"
     np.testing.assert_allclose(fuse["source_noise"]["lsq_inflation"], 1.0)
+
+
+def test_fuse_cli_runs_the_classical_and_guided_methods_when_asked(pipeline, tmp_path):
+    from experiments.fuse import main
+
+    _, _, root = pipeline
+    seq, run = str(root / "outdoors_run0"), str(root / "run")
+    args = ["--seq", seq, "--checkpoint", run, "--out", str(tmp_path), "--no-progress"]
+    assert main([*args, "--classical"]) == 0
+    fuse = json.loads((tmp_path / "outdoors_run0" / "fuse.json").read_text())
+    assert list(fuse["methods"]) == list(ALL)
+    assert set(fuse["fusion_bound"]["methods"]) >= {"doppler_lsq_ekf", "cvrdcnet_lsq_ekf"}
