@@ -12,10 +12,10 @@ the radar stamps in the radar frame:
 - with `classical=True`: `doppler_lsq` (CFAR point cloud -> REVE RANSAC-LSQ, its covariance
   from the residuals; failed frames are NaN, scored as missing) and `doppler_lsq_ekf` (the same
   EKF fed those velocities and covariances, RIO-like);
-- with `classical=True` too: `cvrdcnet_lsq` (the same point clouds, each point's Doppler wrap
-  chosen by the network's velocity where that keeps at least as many inliers as the detector's
-  wrap test, `baselines.guided_doppler_lsq`) and `cvrdcnet_lsq_ekf` (the EKF fed it). The
-  network resolves the aliasing, the Doppler fit gives the precision.
+- with `classical=True` too: `cvrdcnet_lsq` (the same point clouds, fitted on the points
+  whose Doppler wrap from the detector's test agrees with the one the network's velocity
+  implies, `baselines.guided_doppler_lsq`) and `cvrdcnet_lsq_ekf` (the EKF fed it). The
+  network checks the aliasing, the Doppler fit gives the precision.
 
 The filter starts from the data alone by default (`FuseConfig.init = "data"`: attitude from the
 accelerometer, velocity from the first second of measurements) or, behind

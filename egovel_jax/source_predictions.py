@@ -3,7 +3,7 @@
 `network_predictions` runs CV-RDCNet on every frame with the run's own cube config and
 normalisation; `doppler_lsq_predictions` runs the classical path (CFAR/DoA point cloud ->
 REVE-style RANSAC-LSQ, unfolded by the detector's wrap test) and, given the network's velocity,
-the same clouds unfolded by it. `egovel_jax.fusion` feeds both to
+the same clouds with each point's wrap checked against it. `egovel_jax.fusion` feeds both to
 the filter; `egovel_jax.sigma_calibration` and `experiments.tune_filter` use the network's.
 """
 
@@ -58,7 +58,8 @@ def doppler_lsq_predictions(
 
     Args:
         velocity_prior: (N, 3) m/s per frame (the network's mean), to add the same clouds
-            unfolded by it (`baselines.guided_doppler_lsq`, "inliers" rule); NaN rows: none.
+            checked against it (`baselines.guided_doppler_lsq`, "consensus" rule: only the
+            points whose detector wrap agrees with the prior's); NaN rows: none.
 
     Returns:
         {"doppler_lsq": (mean (N, 3), cov (N, 3, 3))} and, with a prior, "cvrdcnet_lsq" the

@@ -473,8 +473,19 @@ def doppler_lsq(
     return jax.tree_util.tree_map(lambda a: a[0], out) if single else out
 
 
-#: `guided_doppler_lsq`'s rules for choosing between its two unfoldings.
-GUIDED_SELECT = ("prior", "inliers")
+#: `guided_doppler_lsq`'s rules for combining the prior's unfolding with the detector's.
+GUIDED_SELECT = ("consensus", "inliers", "prior")
+
+
+def _prior_unfolded(cloud: PointCloud, prior: jax.Array, period: float) -> jax.Array:
+    """Radial speeds unfolded by a prior velocity, `v_r + round((-u^T v_p - v_r) / P) P`,
+    fields (..., N), prior (..., 3)."""
+    pos = jnp.stack([jnp.asarray(c, jnp.float32) for c in (cloud.x, cloud.y, cloud.z)], -1)
+    rng = jnp.sqrt(jnp.sum(pos**2, axis=-1))
+    u = pos / jnp.where(rng > 0, rng, 1.0)[..., None]
+    expected = -jnp.sum(u * prior[..., None, :], axis=-1)
+    vr = jnp.asarray(cloud.radial_velocity, jnp.float32)
+    return vr + jnp.round((expected - vr) / period) * period
 
 
 def guided_doppler_lsq(
@@ -482,50 +493,64 @@ def guided_doppler_lsq(
     key: jax.Array,
     velocity_prior,
     config: DopplerLsqConfig,
-    select: str = "inliers",
+    select: str = "consensus",
 ) -> EgoVelocityEstimate:
-    """Doppler LSQ on radial speeds unfolded by a velocity prior (e.g. the network's estimate).
+    """Doppler LSQ with each point's Doppler wrap checked against a velocity prior (e.g. the
+    network's estimate).
 
-    The detector's TDM wrap test picks each point's wrap count from the phase of a handful of
-    redundant element pairs; at low SNR it misfires (on the simulated walks, where nothing
-    wraps, 9-16 % of the points get k != 0). A prior velocity v_p within half a velocity
-    period of the truth along each direction (|u^T (v_p - v)| < v_max, about 2 m/s) gives
-    every static point its right wrap,
+    The detector's TDM wrap test picks each point's wrap count k_det from the phase of a
+    handful of redundant element pairs; at low SNR it misfires (on the simulated walks, where
+    nothing wraps, 9-16 % of the points get k != 0). A prior velocity v_p within v_max of the
+    truth along a direction (|u^T (v_p - v)| < v_max, about 2 m/s) gives a static point its
+    wrap independently,
 
-        k_i = round((-u_i^T v_p - v_r,i) / (2 v_max)),
+        k_prior,i = round((-u_i^T v_p - v_r,i) / (2 v_max)).
 
-    which is `doppler_lsq`'s "prior" unfolding. The prior only chooses wraps: the velocity is
-    still the least-squares fit of the unfolded radial speeds, so its precision is Doppler
-    LSQ's (cm/s), not the prior's.
+    The velocity is always the least-squares fit of unfolded radial speeds, so its precision is
+    Doppler LSQ's (cm/s), not the prior's.
 
     Args:
         cloud: point cloud, fields (N,) or (B, N).
-        key: PRNG key (the same RANSAC draws serve both unfoldings).
+        key: PRNG key (the same RANSAC draws serve every fit).
         velocity_prior: (3,) or (B, 3) m/s in the sensor frame; a NaN row (no prior for that
-            frame) leaves the detector's unfolding.
+            frame) gives the detector's unfolding.
         config: a configuration with `velocity_period` (`detector_config`); its `unwrap` is
             ignored.
-        select: "prior": always the prior's unfolding (where the prior is finite);
-            "inliers": per frame, the one of the two unfoldings (the prior's, the detector's
-            wrap test) whose fit keeps more inliers, the prior's on a tie, so that a prior that
-            is off by more than v_max along some directions cannot do worse than the detector.
+        select: "consensus" (default): only the points whose two wraps agree, k_det = k_prior,
+            are fitted. A point the two tests disagree on is a misfired wrap test, a mover or a
+            prior more than v_max off along its direction; dropping it is a quality cut. A
+            frame whose consensus fit fails (too few points agree: a prior far off) gets the
+            detector's fit. "inliers": the prior's unfolding of every point, or the
+            detector's where that fit keeps more inliers. "prior": the prior's unfolding.
 
     Returns:
-        `EgoVelocityEstimate` of the chosen unfolding per frame.
+        `EgoVelocityEstimate` of the chosen fit per frame.
     """
     if select not in GUIDED_SELECT:
         raise ValueError(f"select: expected one of {GUIDED_SELECT}, found {select!r}")
     if config.velocity_period is None:
         raise ValueError("config.velocity_period: guided_doppler_lsq needs the radar's 2 v_max")
     prior = jnp.asarray(velocity_prior, jnp.float32)
+    expected_shape = tuple(jnp.shape(cloud.x)[:-1]) + (3,)
+    if prior.shape != expected_shape:
+        raise ValueError(f"velocity_prior: expected shape {expected_shape}, found {prior.shape}")
     usable = jnp.all(jnp.isfinite(prior), axis=-1)
     detected = doppler_lsq(cloud, key, dataclasses.replace(config, unwrap="detection"))
-    guided = doppler_lsq(
-        cloud,
-        key,
-        dataclasses.replace(config, unwrap="prior"),
-        velocity_prior=jnp.where(usable[..., None], prior, 0.0),
-    )
+    safe_prior = jnp.where(usable[..., None], prior, 0.0)
+    if select == "consensus":
+        period = float(config.velocity_period)
+        vr_prior = _prior_unfolded(cloud, safe_prior, period)
+        vr_det = jnp.asarray(cloud.radial_velocity, jnp.float32) + period * jnp.asarray(
+            cloud.doppler_wrap, jnp.float32
+        )
+        agree = jnp.abs(vr_prior - vr_det) < 0.5 * period
+        consensus = cloud._replace(radial_velocity=vr_det, valid=jnp.asarray(cloud.valid) & agree)
+        plain = dataclasses.replace(config, unwrap="none", velocity_period=None)
+        guided = doppler_lsq(consensus, key, plain)
+    else:
+        guided = doppler_lsq(
+            cloud, key, dataclasses.replace(config, unwrap="prior"), velocity_prior=safe_prior
+        )
     take = usable & guided.valid
     if select == "inliers":
         take &= ~detected.valid | (guided.num_inliers >= detected.num_inliers)
