@@ -102,6 +102,8 @@ def test_a_prior_that_agrees_nowhere_gives_the_detectors_fit(rng):
     est = guided_doppler_lsq(cloud, key, off, CONFIG)
     detected = doppler_lsq(cloud, key, CONFIG)
     np.testing.assert_allclose(np.asarray(est.velocity), np.asarray(detected.velocity), atol=1e-6)
+    # the detector's fit itself (all 80 points), not a consensus of the few that agree
+    np.testing.assert_array_equal(np.asarray(est.inlier_mask), np.asarray(detected.inlier_mask))
 
 
 def test_batches_and_missing_priors(rng):
