@@ -448,22 +448,29 @@ def _network_methods(seq, problem: FilterProblem, cfg: FuseConfig, noise: Source
     return params, runs
 
 
+def _lsq_method(seq, problem: FilterProblem, pair, cfg: FuseConfig, noise):
+    """(params, lsq problem) of a filter fed a Doppler-LSQ source (`pair` = calibrated (mean,
+    cov)): the network filter's parameters with the source's covariance at scale 1, and the
+    inputs with the white-noise equivalent of its correlated errors."""
+    base = problem.params
+    lsq_cov = pair[1] * source_inflation(seq, noise, cfg, "lsq")[None]
+    params = base._replace(network_cov_scale=base.network_cov_scale * 0.0 + 1.0)
+    return params, filter_problem(seq, pair[0], lsq_cov, cfg, noise)
+
+
 def _classical_method(seq, problem: FilterProblem, classical, cfg: FuseConfig, noise, net):
     """`doppler_lsq_ekf`'s parameters, inputs and, from the data, the start it picks.
 
     Returns (params, inputs, init, start source name). The start is Doppler LSQ's when it
-    claims the smaller credible sigma in the first second (`_start_sigma`), the network's
-    otherwise, widened to cover both (`_widen_start`).
+    claims the smaller credible sigma in the first second (`_start_sigma`, on the per-frame
+    claims, before the correlation inflation), the network's otherwise, widened to cover both
+    (`_widen_start`).
     """
-    base = problem.params
-    # the filter gets the white-noise equivalent of its correlated errors; the start's
-    # choice of source (_start_sigma) compares the per-frame claims
-    lsq_cov = classical[1] * source_inflation(seq, noise, cfg, "lsq")[None]
-    lsq_problem = filter_problem(seq, classical[0], lsq_cov, cfg, noise)
-    params = base._replace(network_cov_scale=base.network_cov_scale * 0.0 + 1.0)
+    params, lsq_problem = _lsq_method(seq, problem, classical, cfg, noise)
     init, start_source = problem.init, "cvrdcnet"
     if cfg.init != "data":
         return params, lsq_problem.inputs, init, "groundtruth"
+    base = problem.params
     t_radar = seq.radar_timestamps
     net_sigma = _start_sigma(t_radar, net[0], net[1] * float(base.network_cov_scale))
     if _start_sigma(t_radar, *classical) < net_sigma:
@@ -570,10 +577,8 @@ def run_methods(
         params["doppler_lsq_ekf"], runs["doppler_lsq_ekf"] = lsq_params, lsq_inputs
     if guided is not None:
         guided = (guided[0], noise.calibrate_lsq(guided[1]))
-        g_params, g_inputs, _, _ = _classical_method(
-            seq, problem, guided, cfg, noise, (net_mean, net_cov)
-        )
-        params["cvrdcnet_lsq_ekf"], runs["cvrdcnet_lsq_ekf"] = g_params, g_inputs
+        g_params, g_problem = _lsq_method(seq, problem, guided, cfg, noise)
+        params["cvrdcnet_lsq_ekf"], runs["cvrdcnet_lsq_ekf"] = g_params, g_problem.inputs
     reports["init_source"] = start_source
     reports["init_velocity_std"] = float(np.sqrt(np.asarray(init.P)[3, 3]))
     estimates = _run_filters(seq, params, runs, init, cfg, truth, reports)

@@ -73,11 +73,12 @@ def doppler_lsq_predictions(
             f"velocity_prior: expected ({seq.num_frames}, 3) for {seq.name}, found "
             f"{np.shape(velocity_prior)}"
         )
+    prior = None if velocity_prior is None else np.asarray(velocity_prior, np.float32)
     detector = make_detector(seq.calib)
     config = detector_config(float(detector.prep.velocity_period))
     key = jax.random.key(seed)
     out: dict[str, tuple[list, list]] = {"doppler_lsq": ([], [])}
-    if velocity_prior is not None:
+    if prior is not None:
         out["cvrdcnet_lsq"] = ([], [])
     bar = tqdm(
         total=seq.num_frames, desc=f"doppler_lsq {seq.name}", unit="frame", disable=not progress
@@ -87,9 +88,8 @@ def doppler_lsq_predictions(
         key, sub = jax.random.split(key)
         cloud = detector(adc)
         estimates = {"doppler_lsq": doppler_lsq(cloud, sub, config)}
-        if velocity_prior is not None:
-            prior = np.asarray(velocity_prior, np.float32)[idx]
-            estimates["cvrdcnet_lsq"] = guided_doppler_lsq(cloud, sub, prior, config)
+        if prior is not None:
+            estimates["cvrdcnet_lsq"] = guided_doppler_lsq(cloud, sub, prior[idx], config)
         for name, est in estimates.items():
             out[name][0].append(np.asarray(est.velocity, np.float64))
             out[name][1].append(np.asarray(est.covariance, np.float64))

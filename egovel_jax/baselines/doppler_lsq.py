@@ -301,9 +301,9 @@ def _least_squares(u, vr, weights, config: DopplerLsqConfig):
     return velocity, covariance, cond, count, residual
 
 
-def _unwrap(cloud: PointCloud, priors: jax.Array, config: DopplerLsqConfig) -> PointCloud:
+def _unwrap(cloud: PointCloud, priors: jax.Array | None, config: DopplerLsqConfig) -> PointCloud:
     """The radial velocities unfolded as `config.unwrap` says (module docstring), fields
-    (B, N), priors (B, 3)."""
+    (..., N), priors (..., 3) (only for "prior")."""
     vr = jnp.asarray(cloud.radial_velocity, jnp.float32)
     period = jnp.float32(config.velocity_period)
     if config.unwrap == "detection":
@@ -312,7 +312,7 @@ def _unwrap(cloud: PointCloud, priors: jax.Array, config: DopplerLsqConfig) -> P
         pos = jnp.stack([jnp.asarray(c, jnp.float32) for c in (cloud.x, cloud.y, cloud.z)], -1)
         rng = jnp.sqrt(jnp.sum(pos**2, axis=-1))
         u = pos / jnp.where(rng > 0, rng, 1.0)[..., None]
-        expected = -jnp.einsum("bnk,bk->bn", u, priors)
+        expected = -jnp.sum(u * priors[..., None, :], axis=-1)
         vr = vr + jnp.round((expected - vr) / period) * period
     return cloud._replace(radial_velocity=vr)
 
@@ -477,17 +477,6 @@ def doppler_lsq(
 GUIDED_SELECT = ("consensus", "inliers", "prior")
 
 
-def _prior_unfolded(cloud: PointCloud, prior: jax.Array, period: float) -> jax.Array:
-    """Radial speeds unfolded by a prior velocity, `v_r + round((-u^T v_p - v_r) / P) P`,
-    fields (..., N), prior (..., 3)."""
-    pos = jnp.stack([jnp.asarray(c, jnp.float32) for c in (cloud.x, cloud.y, cloud.z)], -1)
-    rng = jnp.sqrt(jnp.sum(pos**2, axis=-1))
-    u = pos / jnp.where(rng > 0, rng, 1.0)[..., None]
-    expected = -jnp.sum(u * prior[..., None, :], axis=-1)
-    vr = jnp.asarray(cloud.radial_velocity, jnp.float32)
-    return vr + jnp.round((expected - vr) / period) * period
-
-
 def guided_doppler_lsq(
     cloud: PointCloud,
     key: jax.Array,
@@ -535,22 +524,21 @@ def guided_doppler_lsq(
     if prior.shape != expected_shape:
         raise ValueError(f"velocity_prior: expected shape {expected_shape}, found {prior.shape}")
     usable = jnp.all(jnp.isfinite(prior), axis=-1)
-    detected = doppler_lsq(cloud, key, dataclasses.replace(config, unwrap="detection"))
     safe_prior = jnp.where(usable[..., None], prior, 0.0)
+    by_test_config = dataclasses.replace(config, unwrap="detection")
+    by_prior_config = dataclasses.replace(config, unwrap="prior")
+    detected = doppler_lsq(cloud, key, by_test_config)
     if select == "consensus":
-        period = float(config.velocity_period)
-        vr_prior = _prior_unfolded(cloud, safe_prior, period)
-        vr_det = jnp.asarray(cloud.radial_velocity, jnp.float32) + period * jnp.asarray(
-            cloud.doppler_wrap, jnp.float32
+        by_test = _unwrap(cloud, None, by_test_config)
+        by_prior = _unwrap(cloud, safe_prior, by_prior_config)
+        agree = jnp.abs(by_prior.radial_velocity - by_test.radial_velocity) < (
+            0.5 * config.velocity_period
         )
-        agree = jnp.abs(vr_prior - vr_det) < 0.5 * period
-        consensus = cloud._replace(radial_velocity=vr_det, valid=jnp.asarray(cloud.valid) & agree)
+        consensus = by_test._replace(valid=jnp.asarray(cloud.valid) & agree)
         plain = dataclasses.replace(config, unwrap="none", velocity_period=None)
         guided = doppler_lsq(consensus, key, plain)
     else:
-        guided = doppler_lsq(
-            cloud, key, dataclasses.replace(config, unwrap="prior"), velocity_prior=safe_prior
-        )
+        guided = doppler_lsq(cloud, key, by_prior_config, velocity_prior=safe_prior)
     take = usable & guided.valid
     if select == "inliers":
         take &= ~detected.valid | (guided.num_inliers >= detected.num_inliers)
