@@ -19,7 +19,8 @@ the radar stamps in the radar frame:
 
 The filter starts from the data alone by default (`FuseConfig.init = "data"`: attitude from the
 accelerometer, velocity from the first second of measurements) or, behind
-`init="groundtruth"`, from the exact state (the paper's setting). Its IMU model is a datasheet
+`init="groundtruth"`, from the exact state (the paper's setting); that set-up, per sequence, is
+`egovel_jax.fusion_problem` (re-exported here). Its IMU model is a datasheet
 preset (`FuseConfig.imu`), the sources' noise models are fitted on validation data
 (`source_noise.json` of the run), and the robust rules (`ekf.ROBUST_DEFAULTS`) keep a source
 that is off, overconfident or failing from pulling the state away.
@@ -41,27 +42,37 @@ from . import coloradar, ekf, groundtruth, metrics, sigma_calibration
 from .coloradar import layout
 from .dataset import target_velocity
 from .ekf import FilterParams
-from .ekf.imu_presets import (
-    MIN_SAMPLES_FOR_FLOOR,
-    ImuNoisePreset,
-    bias_scale_from_floor,
-    imu_preset,
-    white_noise_from_data,
-)
+from .ekf.imu_presets import imu_preset
 from .fusion_outputs import write_outputs, write_tum
+from .fusion_problem import (  # noqa: F401  (re-exported: the set-up is part of fusion's API)
+    CORRELATED_NOISE_MODES,
+    DATA_INIT_TILT_STD,
+    DEFAULT_NOISE,
+    IMU_NOISE_MODES,
+    FilterProblem,
+    FuseConfig,
+    _imu_noise_report,
+    _start_sigma,
+    _widen_start,
+    filter_params,
+    filter_problem,
+    imu_noise_model,
+    imu_radar_extrinsics,
+    source_inflation,
+)
 from .inference import load_trained_model
 from .source_noise import SourceNoise
 from .source_predictions import doppler_lsq_predictions, network_predictions
 
 log = logging.getLogger("egovel_jax.fusion")
-DEFAULT_NOISE = SourceNoise()
-#: rad, the tilt standard deviation of a filter started from the data (`filter_problem`).
-DATA_INIT_TILT_STD = 0.03
+#: `fuse_sequence`'s settings when none are given (frozen: safe to share).
+DEFAULT_CONFIG = FuseConfig()
 
 FILTER_METHODS = ("imu_only", "cvrdcnet_ekf_vm", "cvrdcnet_ekf_vm_sigma")
 METHODS = ("cvrdcnet", *FILTER_METHODS)
 CLASSICAL_METHODS = ("doppler_lsq", "doppler_lsq_ekf")
-#: Doppler LSQ unfolded by the network's velocity, alone and fused (with `classical`).
+#: Doppler LSQ with its wraps checked by the network's velocity, alone and fused (with
+#: `classical`).
 GUIDED_METHODS = ("cvrdcnet_lsq", "cvrdcnet_lsq_ekf")
 #: Lower bound of the online noise scale lambda of `cvrdcnet_ekf_vm` (the robust rules' is 1/4).
 #: Its fixed R is one number for every frame: the validation MSE times the correlation-time
@@ -72,11 +83,6 @@ GUIDED_METHODS = ("cvrdcnet_lsq", "cvrdcnet_lsq_ekf")
 #: foreign mine 0.106 -> 0.088 (bound 0.097). The network-covariance modes keep 1/4: their scale
 #: is calibrated per frame, and 1/16 there cost the foreign ride 0.41 -> 0.46 in x.
 FIXED_R_NOISE_SCALE_MIN = 1.0 / 16.0
-#: `FuseConfig.correlated_noise`: which sources get their correlation-time inflation.
-CORRELATED_NOISE_MODES = ("network", "both", "off")
-#: `FuseConfig.imu_noise`: the white densities from the preset raised to the stream's floor, or
-#: the preset alone.
-IMU_NOISE_MODES = ("data", "preset")
 #: The EKF fed the network's Sigma through the run's learned map (`egovel_jax.sigma_calibration`;
 #: only when the run has a `sigma_map.json`).
 CALIBRATED_METHOD = "cvrdcnet_ekf_vm_sigma_cal"
@@ -88,69 +94,6 @@ FUSED_INPUTS = {
     "doppler_lsq_ekf": "doppler_lsq",
     "cvrdcnet_lsq_ekf": "cvrdcnet_lsq",
 }
-
-
-@dataclasses.dataclass(frozen=True)
-class FuseConfig:
-    """Filter settings of `fuse_sequence`.
-
-    Attributes:
-        init: "data" (`ekf.init_from_data`: attitude from the accelerometer, velocity from the
-            first second of measurements; what a user of real data has) or "groundtruth" (the
-            paper's setting: the exact state of the first IMU sample).
-        imu: the IMU noise preset of the filter (`ekf.imu_presets`, from datasheets).
-        imu_noise: "data" (default): each white density at least what the sequence's own IMU
-            stream shows (`ekf.imu_presets.white_noise_from_data`: vibration and a noisier
-            unit than the preset's raise it); "preset": the datasheet preset alone.
-        robust: the robust fusion rules (`ekf.ROBUST_DEFAULTS`: per-axis Huber update, online
-            noise scale, source health); False gives the paper's plain EKF with its
-            chi-square gate.
-        fixed_sigma: m/s, R = fixed_sigma^2 I for `cvrdcnet_ekf_vm`; None: the per-axis
-            variance of the network's validation residuals (`source_noise.json` of the run).
-        network_cov_scale: multiplies the network's Sigma_k in `cvrdcnet_ekf_vm_sigma`; None:
-            the scale fitted on validation data.
-        batch_size: frames per network call.
-        update: the radar update of every filter method (`ekf.run_filter`'s `update`: "ekf",
-            "iekf" or "ukf"; docs/filter_updates.md).
-        correlated_noise: whose covariances are inflated by their errors' correlation time
-            (`source_noise.json`, docs/fusion.md): "network" (default), "both" (Doppler LSQ
-            too) or "off". Doppler LSQ's correlation comes from the scene, so our validation
-            scenes' figure need not hold on other data: opt-in.
-    """
-
-    init: str = "data"
-    imu: str = "3dm-gx5-25"
-    imu_noise: str = "data"
-    robust: bool = True
-    fixed_sigma: float | None = None
-    network_cov_scale: float | None = None
-    batch_size: int = 8
-    update: str = "ekf"
-    correlated_noise: str = "network"
-
-    def __post_init__(self):
-        if self.update not in ekf.UPDATES:
-            raise ValueError(
-                f"FuseConfig.update: expected one of {ekf.UPDATES}, found {self.update!r}"
-            )
-        if self.init not in ("groundtruth", "data"):
-            raise ValueError(
-                f"FuseConfig.init: expected 'groundtruth' or 'data', found {self.init!r}"
-            )
-        imu_preset(self.imu)  # raises on an unknown name, listing the known ones
-        if self.correlated_noise not in CORRELATED_NOISE_MODES:
-            raise ValueError(
-                f"FuseConfig.correlated_noise: expected one of {CORRELATED_NOISE_MODES}, "
-                f"found {self.correlated_noise!r}"
-            )
-        if self.imu_noise not in IMU_NOISE_MODES:
-            raise ValueError(
-                f"FuseConfig.imu_noise: expected one of {IMU_NOISE_MODES}, found {self.imu_noise!r}"
-            )
-        for name in ("fixed_sigma", "network_cov_scale"):
-            v = getattr(self, name)
-            if v is not None and not v > 0:
-                raise ValueError(f"FuseConfig.{name}: expected > 0 or None, found {v}")
 
 
 class MethodEstimate(NamedTuple):
@@ -169,27 +112,6 @@ class FuseResult(NamedTuple):
     truth: np.ndarray  # (N, 3)
     estimates: dict[str, MethodEstimate]
     summary: dict
-
-
-def imu_radar_extrinsics(calib: coloradar.Calib) -> tuple[np.ndarray, np.ndarray]:
-    """(R_IR, p_IR): the radar pose in the IMU frame, T_imu_radar = T_base_imu^-1 T_base_cascade."""
-    R_bi, p_bi = calib.T_base_imu.rotation, np.asarray(calib.T_base_imu.translation)
-    R_bc, p_bc = calib.T_base_cascade.rotation, np.asarray(calib.T_base_cascade.translation)
-    return R_bi.T @ R_bc, R_bi.T @ (p_bc - p_bi)
-
-
-def _imu_truth_at(seq: coloradar.Sequence, t: float):
-    """(q_WI xyzw, v_W, p_W) of the IMU at stamp t: simulator truth if present, else poses."""
-    truth_file = seq.path / layout.SIM_TRUTH_FILE
-    if truth_file.is_file():
-        with np.load(truth_file) as z:
-            ti = z["imu_timestamps"]
-            k = int(np.argmin(np.abs(ti - t)))
-            if abs(ti[k] - t) < 1e-6:
-                return z["imu_quaternion_xyzw"][k], z["imu_velocity"][k], z["imu_position"][k]
-    kin = groundtruth.sensor_kinematics(seq.groundtruth, seq.calib.T_base_imu, np.array([t]))
-    q = Rotation.from_matrix(kin.R_world_sensor[0]).as_quat()
-    return q, kin.v_world_sensor[0], kin.p_world_sensor[0]
 
 
 def _radar_truth_trajectory(seq: coloradar.Sequence, t: np.ndarray):
@@ -217,182 +139,6 @@ def _nees(est: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> np.ndarray:
     out = np.full(e.shape[0], np.nan)
     out[ok] = np.einsum("ni,ni->n", e[ok], np.linalg.solve(cov[ok], e[ok][..., None])[..., 0])
     return out
-
-
-class FilterProblem(NamedTuple):
-    """What `ekf.run_filter` needs for one sequence, plus which frames carry a measurement."""
-
-    inputs: ekf.FilterInputs
-    init: ekf.FilterInit
-    params: FilterParams
-    valid: np.ndarray  # (N,) frames with a finite measurement and covariance
-    t0: float  # Unix s of the first IMU sample used; filter stamps are relative to it
-
-
-def imu_noise_model(seq: coloradar.Sequence, cfg: FuseConfig) -> ImuNoisePreset:
-    """The filter's IMU noise model for `seq`: the preset, with its white densities raised to
-    the stream's own floor when `cfg.imu_noise == "data"` (`white_noise_from_data`), and its
-    biases scaled by how much noisier than the preset the quietest gyro axis is
-    (`bias_scale_from_floor`: a unit of a lower grade than the preset)."""
-    preset = imu_preset(cfg.imu)
-    if cfg.imu_noise == "preset":
-        return preset
-    imu = seq.imu
-    if imu.timestamps.size < MIN_SAMPLES_FOR_FLOOR:
-        log.warning(
-            "%s: %d IMU samples, fewer than the %d the data floor needs; the %s preset's "
-            "densities are used as they are",
-            seq.name, imu.timestamps.size, MIN_SAMPLES_FOR_FLOOR, preset.name,
-        )  # fmt: skip
-        return preset
-    gyro_floor, accel_floor = white_noise_from_data(imu.timestamps, imu.gyro, imu.accel)
-    scale = bias_scale_from_floor(preset, gyro_floor)
-    return preset.with_floor(gyro_floor, accel_floor).with_bias_scale(scale)
-
-
-def _imu_noise_report(seq: coloradar.Sequence, cfg: FuseConfig) -> dict:
-    """The white densities the filter used, per axis, and where they came from (fuse.json)."""
-    used, preset = imu_noise_model(seq, cfg), imu_preset(cfg.imu)
-    vec = lambda x: [float(v) for v in np.broadcast_to(x, (3,))]  # noqa: E731
-    return {
-        "mode": cfg.imu_noise,
-        "gyro_noise_density": vec(used.gyro_noise_density),
-        "accel_noise_density": vec(used.accel_noise_density),
-        "preset_gyro_noise_density": float(preset.gyro_noise_density),
-        "preset_accel_noise_density": float(preset.accel_noise_density),
-        # the factor on the preset's turn-on biases and bias random walks (1: the preset's)
-        "bias_scale": float(used.gyro_bias_std / preset.gyro_bias_std),
-    }
-
-
-def source_inflation(
-    seq: coloradar.Sequence, noise: SourceNoise, cfg: FuseConfig, source: str = "network"
-) -> np.ndarray:
-    """(3, 3) factors sqrt(f_i f_j) on a source's covariance, f = max(1, tau_i / dt): its
-    errors' correlation time over the sequence's median radar frame interval
-    (`SourceNoise.network_inflation`, or `lsq_inflation` for source="lsq"; 1 where the noise
-    file has no correlation fit or `cfg.correlated_noise` leaves the source out)."""
-    if source not in ("network", "lsq"):
-        raise ValueError(f"source: expected 'network' or 'lsq', found {source!r}")
-    if cfg.correlated_noise == "off" or (source == "lsq" and cfg.correlated_noise != "both"):
-        return np.ones((3, 3))
-    t = np.asarray(seq.radar_timestamps, np.float64)
-    dt = float(np.median(np.diff(t))) if t.size > 1 else np.nan
-    if not (np.isfinite(dt) and dt > 0):
-        return np.ones((3, 3))
-    f = np.sqrt(noise.lsq_inflation(dt) if source == "lsq" else noise.network_inflation(dt))
-    return f[:, None] * f[None, :]
-
-
-def filter_params(
-    seq: coloradar.Sequence,
-    cfg: FuseConfig,
-    noise: SourceNoise = DEFAULT_NOISE,
-    imu: ImuNoisePreset | None = None,
-) -> FilterParams:
-    """The filter's parameters for `seq`: extrinsics from its calib, the IMU preset, the
-    sources' noise models, and the robust rules (network-covariance mode; `run_methods` derives
-    the fixed-R mode). `imu`: `imu_noise_model(seq, cfg)`, when the caller already has it."""
-    R_IR, p_IR = imu_radar_extrinsics(seq.calib)
-    fixed = (
-        np.diag(noise.network_variance) * source_inflation(seq, noise, cfg)
-        if cfg.fixed_sigma is None
-        else cfg.fixed_sigma**2 * np.eye(3)
-    )
-    scale = noise.network_cov_scale if cfg.network_cov_scale is None else cfg.network_cov_scale
-    return ekf.make_params(
-        **(imu_noise_model(seq, cfg) if imu is None else imu).filter_kwargs(),
-        **(ekf.ROBUST_DEFAULTS if cfg.robust else {}),
-        R_imu_radar=R_IR,
-        p_imu_radar=p_IR,
-        measurement_covariance=fixed,
-        network_cov_scale=scale,
-        network_cov_weight=1.0,
-    )
-
-
-def filter_problem(
-    seq: coloradar.Sequence,
-    mean: np.ndarray,
-    cov: np.ndarray,
-    cfg: FuseConfig,
-    noise: SourceNoise = DEFAULT_NOISE,
-) -> FilterProblem:
-    """Filter inputs, initial state and parameters (network-covariance mode) for `seq`.
-
-    The filter starts at the IMU sample at or before the first radar frame; stamps are taken
-    relative to it, since float32 cannot hold Unix seconds to a microsecond. With
-    `cfg.init == "data"` the initial velocity comes from these measurements.
-    """
-    imu, t_radar = seq.imu, seq.radar_timestamps
-    i0 = max(int(np.searchsorted(imu.timestamps, t_radar[0], side="right")) - 1, 0)
-    t0 = float(imu.timestamps[i0])
-    ok = np.all(np.isfinite(mean), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
-    inputs = ekf.make_filter_inputs(
-        imu.timestamps[i0:] - t0,
-        imu.gyro[i0:],
-        imu.accel[i0:],
-        t_radar - t0,
-        np.where(ok[:, None], mean, 0.0),
-        np.where(ok[:, None, None], cov, np.eye(3)),
-        ok,
-    )
-    imu_model = imu_noise_model(seq, cfg)  # the stream's floor, once for the model and the start
-    params = filter_params(seq, cfg, noise, imu_model)
-    if cfg.robust and cfg.init == "groundtruth":
-        # Started from the truth the filter is a reference from the first frame: no warm-up.
-        params = params._replace(health_warmup=params.health_warmup * 0.0)
-    if cfg.init == "groundtruth":
-        q, v, p = _imu_truth_at(seq, t0)
-        init = ekf.init_from_groundtruth(q, v, p, **imu_model.init_kwargs())
-    else:
-        # Levelling on a moving platform: walking and riding accelerations in the first
-        # half second tilt the accelerometer's gravity by up to ~0.1 rad, so P0 says so (a P0
-        # that is too sure of the tilt makes good measurements look bad).
-        init = ekf.init_from_data(
-            params._replace(network_cov_weight=params.network_cov_weight * 0.0),
-            inputs,
-            tilt_std=DATA_INIT_TILT_STD,
-            **imu_model.init_kwargs(),
-        )
-    return FilterProblem(inputs, init, params, ok, t0)
-
-
-def _start_sigma(t: np.ndarray, mean: np.ndarray, cov: np.ndarray, window: float = 1.0) -> float:
-    """A source's claimed sigma (m/s, median over frames and axes) in the first `window` s, if
-    its frame-to-frame changes there are credible for it, else inf.
-
-    Credible: on every axis the median |z_k+1 - z_k| is within 3 sqrt(2) sigma + 0.2 m/s
-    (white noise of that sigma, plus what a walking or riding platform's speed changes in
-    0.2 s). A source
-    that folds or fails (Doppler LSQ aliasing on the longboard) jumps by far more; one that
-    claims a sigma it has not got does too. Fewer than 3 valid frames: inf.
-    """
-    ok = np.all(np.isfinite(mean), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
-    if not ok.any():
-        return np.inf
-    use = ok & (t <= t[ok][0] + window)
-    if use.sum() < 3:
-        return np.inf
-    sigma = float(np.median(np.sqrt(np.diagonal(cov[use], axis1=1, axis2=2))))
-    jump = float(np.max(np.median(np.abs(np.diff(mean[use], axis=0)), axis=0)))  # worst axis
-    return sigma if jump <= 3.0 * np.sqrt(2.0) * sigma + 0.2 else np.inf
-
-
-def _widen_start(init: ekf.FilterInit, a: ekf.FilterInit, b: ekf.FilterInit) -> ekf.FilterInit:
-    """`init` with a velocity standard deviation at least the largest difference between the
-    start velocities from two sources (`a`, `b`).
-
-    When the sources disagree on the start, the chosen one may be the wrong one (a classical
-    estimate folded by Doppler aliasing is as smooth as a right one); a start as uncertain as
-    the disagreement lets each filter method's own source pull the state in its first frames
-    instead of distrusting it against a confident, wrong start.
-    """
-    d = float(np.max(np.abs(np.asarray(a.state.v_W) - np.asarray(b.state.v_W))))
-    P = np.asarray(init.P).copy()
-    std = np.sqrt(np.diagonal(P)[3:6])
-    P[3:6, 3:6] = np.diag(np.maximum(std, d) ** 2)
-    return init._replace(P=jnp.asarray(P, dtype=init.P.dtype))
 
 
 def _filter_report(out: ekf.FilterOutputs, params: FilterParams) -> dict:
@@ -640,7 +386,7 @@ def fuse_sequence(
     sequence: str | Path,
     run_dir: str | Path,
     out_dir: str | Path | None = None,
-    cfg: FuseConfig = FuseConfig(),
+    cfg: FuseConfig = DEFAULT_CONFIG,
     *,
     classical: bool = False,
     progress: bool = True,
