@@ -183,7 +183,9 @@ def test_gradient_matches_finite_differences_of_the_reference(sequences, x64):
             float(np.sum(g * d))
             for g, d in zip(leaves, jax.tree_util.tree_leaves(direction), strict=True)
         )
-        h = 1e-5
+        # Central differences' truncation error is O(h^2): at 1e-5 it reached 2.3e-5 of the
+        # derivative along one of these directions; float64 round-off is still far below at 2e-6.
+        h = 2e-6
 
         def shifted(sign, direction=direction, h=h):
             return jax.tree_util.tree_map(

@@ -15,7 +15,7 @@ from test_ekf_trajectory import NOISE, filter_params, radar_readings, simulate
 
 from egovel_jax import ekf
 from egovel_jax.ekf.reference import run_filter_reference
-from egovel_jax.ekf.robust import fade_covariance, fading_factors
+from egovel_jax.ekf.robust import DISTRUST_SIGMA, fade_covariance, fading_factors, robust_factors
 
 STEPS = 88
 DURATION = 20.0
@@ -198,6 +198,44 @@ def test_make_params_refuses_bad_robust_settings():
         ekf.make_params(robust_threshold=0.0)
     with pytest.raises(ValueError, match="fading_max"):
         ekf.make_params(fading_max=0.5)
+    with pytest.raises(ValueError, match="robust_coupling"):
+        ekf.make_params(robust_coupling=1.5)
+
+
+@pytest.mark.parametrize("kappa", [0.0, 0.5, 1.0])
+def test_coupled_huber_weights_against_their_closed_form(kappa):
+    """w_i = max(1, e_i / c), w_i' = max(w_i, (max_j w_j)^kappa), written out in NumPy."""
+    params = _robust(robust_coupling=kappa)
+    c = ekf.ROBUST_DEFAULTS["robust_threshold"]
+    trusted = jnp.array([True, True, False])
+    for e in ([6400.0, 9.0, 2.1], [0.3, 1.0, 2.0], [7.0, 700.0, 70.0]):
+        w = np.maximum(1.0, np.asarray(e) / c)
+        expected = np.maximum(w, w.max() ** kappa)
+        weight, factor = robust_factors(params, jnp.asarray(e), trusted, jnp.asarray(True))
+        np.testing.assert_allclose(weight, expected, rtol=1e-6)
+        np.testing.assert_allclose(factor, np.sqrt(expected) * [1, 1, DISTRUST_SIGMA], rtol=1e-6)
+    # A frame that is not used keeps weight 1 whatever its innovations.
+    weight, _ = robust_factors(params, jnp.array([1e4, 1e4, 1e4]), trusted, jnp.asarray(False))
+    np.testing.assert_array_equal(weight, np.ones(3))
+
+
+def test_a_frame_grossly_off_in_x_barely_moves_z(seq):
+    """One frame 80 sigma off in x and 3 sigma in z (a failing source's first frame, before
+    its health average can distrust it): with the coupling the filter ends that frame near
+    where it would without the frame, uncoupled it takes the z error in as a 3-sigma frame.
+    The other frames are those of a good source."""
+    z = seq.z.copy()
+    k = 30
+    z[k] += np.array([4.0, 0.0, 0.15])
+    inputs, init = _inputs(seq, z, seq.radar_cov), _init(seq)
+    without = inputs._replace(radar_valid=inputs.radar_valid.at[k].set(False))
+    reference = RUN(_robust(), without, init)
+    moved = {}
+    for kappa in (0.0, 0.5):
+        out = RUN(_robust(robust_coupling=kappa), inputs, init)
+        moved[kappa] = float(out.radar_velocity[k, 2] - reference.radar_velocity[k, 2])
+    assert moved[0.0] > 0.01, moved  # uncoupled, the z error is applied as a 3-sigma frame
+    assert abs(moved[0.5]) < 0.2 * moved[0.0], moved
 
 
 def test_noise_scale_starts_from_the_spread_of_the_first_second(seq):

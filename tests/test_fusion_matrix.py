@@ -48,24 +48,9 @@ def imu_case(request):
     return request.param, *_imu_case(IMU_CASES[request.param])
 
 
-#: Cases where the inequality is not met yet (measured; the issue stays open on them). Marked
-#: xfail, not strict, so the suite reports them on every run and a fix shows as XPASS:
-#: - far_off on the rotated mount: the first frame is applied (an axis is distrusted on the
-#:   second) and dead reckoning from the slightly changed state drifts differently, over the
-#:   bound on one axis (the tactical case met it once the start levelled on the motion).
-#: (biased / rotated mount, 0.0005 over in y, met it with the fading memory on P.)
-KNOWN_GAPS = {
-    ("rotated_mount", "far_off"),
-}
-
-
 @pytest.mark.parametrize("kind", SOURCES)
-def test_fusion_never_hurts(imu_case, kind, request):
-    from egovel_jax.fusion import summarise
-
+def test_fusion_never_hurts(imu_case, kind):
     name, seq, truth = imu_case
-    if (name, kind) in KNOWN_GAPS:
-        request.applymarker(pytest.mark.xfail(strict=False, reason="known gap, see KNOWN_GAPS"))
     rng = np.random.default_rng(len(kind))
     mean, cov = _source(kind, truth, rng)
     # A source that is off from its first frame cannot start the filter: that case starts

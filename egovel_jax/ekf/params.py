@@ -43,6 +43,9 @@ class FilterParams(NamedTuple):
             squared innovation y_i^2 / S_ii exceeds c has its variance inflated by
             (y_i^2 / S_ii) / c, which bounds any one frame's pull on the state (inf: the plain
             Gaussian update).
+        robust_coupling: () kappa in [0, 1]: every axis's Huber weight is raised to at least
+            the frame's largest one to the power kappa, w_i' = max(w_i, (max_j w_j)^kappa)
+            (`egovel_jax.ekf.robust.robust_factors`; 0: each axis on its own).
         noise_adapt_rate: () beta in [0, 1), rate of the online per-axis variance scale
             lambda_i (covariance matching; 0: lambda stays 1).
         noise_scale_min, noise_scale_max: () bounds of lambda_i.
@@ -73,6 +76,7 @@ class FilterParams(NamedTuple):
     network_cov_scale: Array
     network_cov_weight: Array
     robust_threshold: Array
+    robust_coupling: Array
     noise_adapt_rate: Array
     noise_scale_min: Array
     noise_scale_max: Array
@@ -174,6 +178,7 @@ def make_params(
     network_cov_scale=1.0,
     network_cov_weight=0.0,
     robust_threshold=math.inf,
+    robust_coupling=0.0,
     noise_adapt_rate=0.0,
     noise_scale_bounds=(1.0, 1.0),
     health_rate=0.0,
@@ -199,7 +204,7 @@ def make_params(
         gate_threshold: NIS gate (default chi2 99.9 % with 3 dof); `math.inf` disables it.
         measurement_covariance: scalar variance (times I) or (3, 3) matrix, (m/s)^2.
         network_cov_scale, network_cov_weight: see `FilterParams`.
-        robust_threshold, noise_adapt_rate, health_rate, health_off, health_on,
+        robust_threshold, robust_coupling, noise_adapt_rate, health_rate, health_off, health_on,
             health_nis_cap: see `FilterParams`; the defaults give the paper's plain EKF.
             `ROBUST_DEFAULTS` holds the settings of the robust fusion.
         noise_scale_bounds: (min, max) of the noise scale lambda.
@@ -217,6 +222,8 @@ def make_params(
     if float(health_on) > float(health_off):
         raise ValueError(f"health_on: expected <= health_off ({health_off}), found {health_on}")
     r = _covariance(measurement_covariance, dtype)
+    if not 0.0 <= float(robust_coupling) <= 1.0:
+        raise ValueError(f"robust_coupling: expected a value in [0, 1], found {robust_coupling}")
     if not (float(fading_max) >= 1.0 and float(fading_gain) >= 0.0):
         raise ValueError(
             f"fading_max, fading_gain: expected max >= 1 and gain >= 0, found {fading_max}, "
@@ -238,6 +245,7 @@ def make_params(
         network_cov_scale=scalar("network_cov_scale", network_cov_scale),
         network_cov_weight=scalar("network_cov_weight", network_cov_weight),
         robust_threshold=positive("robust_threshold", robust_threshold),
+        robust_coupling=scalar("robust_coupling", robust_coupling),
         noise_adapt_rate=rate("noise_adapt_rate", noise_adapt_rate),
         noise_scale_min=positive("noise_scale_bounds[0]", lam_lo),
         noise_scale_max=positive("noise_scale_bounds[1]", lam_hi),

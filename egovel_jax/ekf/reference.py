@@ -336,6 +336,10 @@ class _ReferenceFilter:
         weight = np.ones(3, np.float64)
         for i in range(3):
             weight[i] = self.adapt_axis(i, y, S, HPH, R_nom)
+        # A frame grossly off in one axis is suspect in all: w_i' = max(w_i, max_j w_j^kappa).
+        largest = max(weight) ** float(self.p["robust_coupling"])
+        for i in range(3):
+            weight[i] = max(weight[i], largest)
         # No axis is used while a distrusted one is grossly off (its offset went beyond
         # health_off in this episode; latched until the axis is trusted again).
         for i in range(3):

@@ -4,7 +4,8 @@ A radar velocity source (the network, Doppler LSQ) can be off in one axis only, 
 or failing for a while. Per axis i of the measurement, with e_i = y_i^2 / S_ii:
 
 - a Huber inflation of the axis's variance by w_i = max(1, e_i / c), which bounds any one
-  frame's pull on the state (`robust_factors`);
+  frame's pull on the state, raised on every axis to at least (max_j w_j)^kappa, since a frame
+  grossly off in one axis is suspect in all (`robust_factors`);
 - an online variance scale lambda_i by covariance matching (`update_source`);
 - a source-health state: the average of e_i with hysteresis and a failure-offset test, which
   stops using an axis that stays inconsistent and uses it again once it has come back
@@ -60,6 +61,7 @@ ROBUST_THRESHOLD = 6.6348966010212145
 ROBUST_DEFAULTS = {
     "gate_threshold": math.inf,
     "robust_threshold": ROBUST_THRESHOLD,
+    "robust_coupling": 0.5,
     "noise_adapt_rate": 0.2,
     "noise_scale_bounds": (0.25, 100.0),
     "health_rate": 0.2,
@@ -229,12 +231,24 @@ DISTRUST_SIGMA = 1e3
 
 
 def robust_factors(params, e, trusted, use):
-    """Per-axis Huber weight w_i = max(1, e_i / c) and the standard-deviation factor
-    sqrt(w_i) (x `DISTRUST_SIGMA` on a distrusted axis) that the update puts on R_k.
+    """Per-axis Huber weight and the standard-deviation factor sqrt(w_i') (x `DISTRUST_SIGMA`
+    on a distrusted axis) that the update puts on R_k:
+
+        w_i = max(1, e_i / c),    w_i' = max(w_i, (max_j w_j)^kappa),
+
+    kappa = `robust_coupling`. The Huber weight bounds an axis's own pull; the coupling says
+    that a frame grossly off in one axis is suspect in the others too. Without it, the first
+    frame of a source that is metres per second off in x (before the health average can
+    distrust it, `update_source`) is applied at full weight in z whenever its z error is
+    within a few sigma, and the attitude that z update tilts is then dead-reckoned for as long
+    as the source stays off (docs/fusion.md, "One frame of a failing source"). kappa = 1/2
+    turns an x axis 80 sigma off (w = 965) into a factor of 31 on the other axes' variance;
+    a consistent frame (every w_i = 1) is unchanged.
 
     With c = inf (the plain filter) e / c = 0: weight 1, factor 1, no NaN.
     """
     weight = jnp.where(use, jnp.maximum(1.0, e / params.robust_threshold), 1.0)
+    weight = jnp.maximum(weight, jnp.max(weight) ** params.robust_coupling)
     factor = jnp.sqrt(weight) * jnp.where(trusted | ~use, 1.0, DISTRUST_SIGMA)
     return weight, factor
 
