@@ -62,7 +62,8 @@ def uncertainty_metrics(estimate: np.ndarray, covariance: np.ndarray, truth: np.
     - `nees`: mean e^T S^-1 e (3 for a consistent estimator);
     - `coverage_1sigma`, `coverage_2sigma`: per axis, the fraction of frames with
       |e_i| <= k sqrt(S_ii) (68.3 % and 95.4 % when consistent);
-    - `mean_sigma`: per axis, the mean of sqrt(S_ii) (m/s).
+    - `mean_sigma`: per axis, the mean of sqrt(S_ii) (m/s);
+    - `covariance_not_pd`: frames left out because their covariance is not positive definite.
     """
     estimate = np.asarray(estimate, np.float64)
     covariance = np.asarray(covariance, np.float64)
@@ -72,7 +73,14 @@ def uncertainty_metrics(estimate: np.ndarray, covariance: np.ndarray, truth: np.
             f"covariance: expected shape {(*estimate.shape, 3)}, found {covariance.shape}"
         )
     ok = _finite_rows(estimate, truth, covariance)
-    e, S = estimate[ok] - truth[ok], covariance[ok]
+    # A covariance that is not positive definite (a filter that lost it in float32) has no
+    # Gaussian to score: its frames are left out and counted, never a crash of the summary.
+    sym = 0.5 * (covariance + np.swapaxes(covariance, -1, -2))
+    pd = np.zeros(ok.shape, bool)
+    pd[ok] = np.linalg.eigvalsh(sym[ok]).min(axis=-1) > 0
+    not_pd = int((ok & ~pd).sum())
+    ok &= pd
+    e, S = estimate[ok] - truth[ok], sym[ok]
     if e.shape[0] == 0:
         nan3 = [math.nan] * 3
         return {
@@ -81,6 +89,7 @@ def uncertainty_metrics(estimate: np.ndarray, covariance: np.ndarray, truth: np.
             "coverage_1sigma": nan3,
             "coverage_2sigma": nan3,
             "mean_sigma": nan3,
+            "covariance_not_pd": not_pd,
         }
     L = np.linalg.cholesky(S)
     w = np.linalg.solve(L, e[..., None])[..., 0]
@@ -93,6 +102,7 @@ def uncertainty_metrics(estimate: np.ndarray, covariance: np.ndarray, truth: np.
         "coverage_1sigma": (np.abs(e) <= sigma).mean(0).tolist(),
         "coverage_2sigma": (np.abs(e) <= 2 * sigma).mean(0).tolist(),
         "mean_sigma": sigma.mean(0).tolist(),
+        "covariance_not_pd": not_pd,
     }
 
 

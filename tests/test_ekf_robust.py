@@ -253,3 +253,31 @@ def test_noise_scale_starts_from_the_spread_of_the_first_second(seq):
     mad = np.median(np.abs(dz - np.median(dz, axis=0)), axis=0)
     r = np.median(seq.radar_cov[t <= t[0] + 1.0] * 0.2**2, axis=0).diagonal()
     np.testing.assert_allclose(lam_o, np.clip((1.4826 * mad) ** 2 / (2 * r), 1, 100), rtol=1e-4)
+
+
+def test_no_fading_while_the_source_is_unused(seq):
+    """x and y grossly off from frame 30 (so no axis is used), z 2 sigma off with one sign (z
+    trusted, its lag-1 average high): P must grow as dead reckoning's, not by the fading
+    factor every frame (it grew x5 a frame and lost positive definiteness in float32)."""
+    z = seq.z.copy()
+    z[30:] += np.array([6.0, -4.0, 0.1])
+    params, init = _robust(health_warmup=0.0), _init(seq)
+    inputs = _inputs(seq, z, seq.radar_cov)
+    out = RUN(params, inputs, init)
+    assert np.asarray(out.radar_rejected)[32:].all()
+    assert np.asarray(out.radar_source.healthy)[32:, 2].all()  # z trusted, but not used
+    assert np.asarray(out.radar_source.lag_average)[32:40, 2].max() > 1.0  # alpha > 1.5
+    dead = RUN(params, inputs._replace(radar_valid=inputs.radar_valid.at[32:].set(False)), init)
+    P, P_dead = np.asarray(out.radar_P[-1]), np.asarray(dead.radar_P[-1])
+    np.testing.assert_allclose(np.diag(P), np.diag(P_dead), rtol=1e-3)
+    assert np.linalg.eigvalsh(0.5 * (P + P.T)).min() > 0
+
+
+def test_fading_factors_are_one_on_unusable_axes():
+    source = ekf.robust.initial_source_state()._replace(lag_average=jnp.array([3.0, 3.0, 3.0]))
+    params = _robust()
+    np.testing.assert_allclose(fading_factors(params, source), [3.5, 3.5, 3.5], rtol=1e-6)
+    gross = source._replace(healthy=jnp.array([False, True, True]), gross=jnp.array([1, 0, 0]) > 0)
+    np.testing.assert_array_equal(fading_factors(params, gross), np.ones(3))
+    distrusted = source._replace(healthy=jnp.array([False, True, True]))
+    np.testing.assert_allclose(fading_factors(params, distrusted), [1.0, 3.5, 3.5], rtol=1e-6)

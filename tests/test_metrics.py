@@ -94,3 +94,21 @@ def test_fusion_bound_by_hand():
     assert (out["cases"], out["within"]) == (6, 4)
     with pytest.raises(ValueError, match="imu_only"):
         metrics.fusion_bound({"net": methods["net"]}, pairs)
+
+
+def test_uncertainty_metrics_leave_out_covariances_that_are_not_positive_definite(rng):
+    """A filter that lost P's positive definiteness must not crash the summary: those frames
+    are left out, counted, and the rest scored as without them."""
+    n = 50
+    truth = rng.normal(size=(n, 3))
+    est = truth + rng.normal(scale=0.1, size=(n, 3))
+    S = np.broadcast_to(0.01 * np.eye(3), (n, 3, 3)).copy()
+    bad = S.copy()
+    bad[7] = np.diag([0.01, -0.02, 0.01])  # indefinite
+    bad[9, 0, 0] = np.nan  # not finite: missing, as before
+    m = metrics.uncertainty_metrics(est, bad, truth)
+    keep = np.setdiff1d(np.arange(n), [7, 9])
+    ref = metrics.uncertainty_metrics(est[keep], S[keep], truth[keep])
+    assert m["covariance_not_pd"] == 1 and ref["covariance_not_pd"] == 0
+    for key in ("nll", "nees", "coverage_1sigma", "mean_sigma"):
+        np.testing.assert_allclose(m[key], ref[key], rtol=1e-12)

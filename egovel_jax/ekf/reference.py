@@ -356,13 +356,13 @@ class _ReferenceFilter:
         return Rk, _symmetric(HPH + Rk), usable, weight
 
     def fade(self):
-        """The fading memory on P along each trusted axis, as explicit rank-one updates."""
+        """The fading memory on P along each usable axis, as explicit rank-one updates."""
         p = self.p
         H = measurement_jacobian_closed_form(_quat_to_matrix(self.q), self.v, self.R_IR, self.p_IR)
         for i in range(3):
             c = self.lag_avg[i] - p["fading_onset"]
             alpha = min(1.0 + p["fading_gain"] * max(c, 0.0), p["fading_max"])
-            if not self.healthy[i] or alpha == 1.0:
+            if not self.healthy[i] or np.any(self.gross) or alpha == 1.0:  # usable axes only
                 continue
             g = self.P @ H[i]
             self.P = self.P + (alpha - 1.0) / float(H[i] @ g) * np.outer(g, g)

@@ -254,7 +254,8 @@ def robust_factors(params, e, trusted, use):
 
 
 def fading_factors(params, source: SourceState):
-    """(3,) alpha_i = min(1 + g max(0, c_i - c_0), alpha_max) on each trusted axis, 1 elsewhere.
+    """(3,) alpha_i = min(1 + g max(0, c_i - c_0), alpha_max) on each usable axis
+    (`usable_axes`), 1 elsewhere.
 
     Covariance matching (`update_source`) explains every innovation excess as source noise.
     When the state is what is off (a filter that followed a source's excursion, or drifted
@@ -266,9 +267,15 @@ def fading_factors(params, source: SourceState):
     axis) lets the next frames correct the state; once they have, the innovations are white
     again and alpha returns to 1. A source whose own errors persist also makes c_i > 0; the
     filter then follows it more closely, which is never worse than the source.
+
+    Only on usable axes: the next frames correct what the fading frees only if they are
+    applied. On an axis that is trusted but unused (another axis grossly off) c_i stays where
+    the failure's first frames left it, and fading every frame by that alpha grew P by x5 a
+    frame, until float32 lost its positive definiteness and then overflowed (a random stress
+    case: a 6-frame burst, x and y grossly off, z trusted; its frames were then all invalid).
     """
     a = 1.0 + params.fading_gain * jnp.maximum(source.lag_average - params.fading_onset, 0.0)
-    return jnp.where(source.healthy, jnp.minimum(a, params.fading_max), 1.0)
+    return jnp.where(usable_axes(source), jnp.minimum(a, params.fading_max), 1.0)
 
 
 def fade_covariance(P, H, alpha):
