@@ -5,34 +5,17 @@ test_imu_noise_floor.py.
 
 from __future__ import annotations
 
-import types
-from pathlib import Path
-
 import numpy as np
 
-from egovel_jax.sim import SimConfig
-from egovel_jax.sim.generate import SequenceSimulator
+from egovel_jax.sim import SimConfig, imu_only_sequence
 
 DURATION = 24.0
 SEQUENCE = "outdoors_run0"
 
 
 def _imu_case(config: SimConfig, sequence: str = SEQUENCE):
-    """A duck-typed sequence (calib, imu, stamps) and the radar truth, without radar frames."""
-    sim = SequenceSimulator(sequence, config)
-    imu, _ = sim.imu()
-    gt, _, _ = sim.groundtruth()
-    truth = sim.radar_kinematics(sim.radar_times)
-    v_radar = truth.R_world_sensor.transpose(0, 2, 1) @ truth.velocity[..., None]
-    seq = types.SimpleNamespace(
-        name=sequence,
-        calib=sim.calib,
-        imu=imu,
-        radar_timestamps=sim.t0 + sim.radar_times,
-        path=Path("/nonexistent"),
-        groundtruth=gt,
-    )
-    return seq, v_radar[..., 0]
+    """A sequence without radar frames (calib, imu, stamps, poses) and the radar truth."""
+    return imu_only_sequence(sequence, config)
 
 
 def _source(kind: str, truth: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:

@@ -30,7 +30,9 @@ from .generate import (
     TEST_SEQUENCES,
     TRAIN_SEQUENCES,
     VAL_SEQUENCES,
+    ImuOnlySequence,
     SequenceSimulator,
+    imu_only_sequence,
     parse_sequence,
 )
 from .imu import ImuNoise, ImuTruth, simulate_imu, true_imu
@@ -47,6 +49,7 @@ __all__ = [
     "FramePaths",
     "GRAVITY",
     "ImuNoise",
+    "ImuOnlySequence",
     "ImuTruth",
     "KINDS",
     "Kinematics",
@@ -73,6 +76,7 @@ __all__ = [
     "default_set_bytes",
     "ensure_calib",
     "frame_paths",
+    "imu_only_sequence",
     "parse_sequence",
     "place_route",
     "radar_geometry",

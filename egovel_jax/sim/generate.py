@@ -23,11 +23,13 @@ import json
 import logging
 import os
 from collections.abc import Iterator
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..coloradar import GroundTruth, ImuData, canonical_name
+from ..coloradar import Calib, GroundTruth, ImuData, canonical_name
 from ..coloradar.layout import PAPER_SPLITS
 from ._blas import single_threaded
 from .calib import CALIB_SEED, element_patterns, extrinsic_error, simulated_calib
@@ -503,3 +505,33 @@ def frame_stats(fp: FramePaths) -> dict:
         "ghost_energy_fraction": float(e[fp.ghost].sum()) / tot,
         "floor_energy_fraction": float(e[fp.floor].sum()) / tot,
     }
+
+
+class ImuOnlySequence(NamedTuple):
+    """What the fusion needs of a sequence, without its radar frames (`imu_only_sequence`)."""
+
+    name: str
+    calib: Calib
+    imu: ImuData
+    radar_timestamps: np.ndarray
+    path: Path
+    groundtruth: GroundTruth
+
+
+def imu_only_sequence(sequence: str, config: SimConfig) -> tuple[ImuOnlySequence, np.ndarray]:
+    """A simulated sequence's calib, IMU, radar stamps and poses, and its radar-frame velocity
+    truth (N, 3) at the radar stamps, without synthesising a radar frame.
+
+    For fusion experiments with velocity sources made from that truth (`fusion.run_methods`
+    takes it where it takes an opened sequence): seconds instead of minutes per sequence. The
+    path does not exist, so nothing is read from disk.
+    """
+    sim = SequenceSimulator(sequence, config)
+    imu, _ = sim.imu()
+    gt, _, _ = sim.groundtruth()
+    truth = sim.radar_kinematics(sim.radar_times)
+    v_radar = truth.R_world_sensor.transpose(0, 2, 1) @ truth.velocity[..., None]
+    seq = ImuOnlySequence(
+        sequence, sim.calib, imu, sim.t0 + sim.radar_times, Path("/nonexistent"), gt
+    )
+    return seq, v_radar[..., 0]
