@@ -174,7 +174,8 @@ def test_fade_covariance_is_a_rank_one_inflation_per_axis(rng, x64):
 def test_white_innovations_leave_the_fading_off(seq):
     """An honest source (sigma 0.05 claimed as such): the lag-1 average of its normalised
     innovations stays near 0, and P is faded on few frames; an offset that persists (the
-    state off by 0.5 m/s, the source right) turns it on."""
+    state off by 0.5 m/s, the source right) turns it on once its innovations are within the
+    Huber point (the first, 3.4 sigma, is not counted)."""
     params = _robust()
     out = RUN(params, _inputs(seq, seq.z, seq.radar_cov), _init(seq))
     lag = np.asarray(out.radar_source.lag_average)
@@ -184,7 +185,24 @@ def test_white_innovations_leave_the_fading_off(seq):
     ti = seq.truth_imu
     off = ekf.init_from_groundtruth(ti.q[0], ti.v_W[0] + np.array([0.5, 0.0, 0.0]), ti.p_W[0])
     out = RUN(params, _inputs(seq, seq.z, seq.radar_cov), off)
-    assert np.asarray(out.radar_source.lag_average)[1:6].max() > 1.0
+    onset = ekf.ROBUST_DEFAULTS["fading_onset"]
+    assert np.asarray(out.radar_source.lag_average)[1:6, 0].max() > 1.5 * onset
+
+
+def test_a_burst_of_the_source_does_not_fade_p(seq):
+    """Six frames 1 m/s off in x (20 sigma) persist as a state offset would, but beyond the
+    Huber point: they are the source's, so the lag-1 average stays below the fading onset and
+    the filter does not follow them (with every product counted it followed them by 0.2 m/s
+    and more: P was faded by up to 10x a frame)."""
+    z = seq.z.copy()
+    z[40:46, 0] += 1.0
+    params, init = _robust(), _init(seq)
+    out = RUN(params, _inputs(seq, z, seq.radar_cov), init)
+    lag = np.asarray(out.radar_source.lag_average)[38:48, 0]
+    assert lag.max() < ekf.ROBUST_DEFAULTS["fading_onset"], lag
+    err = _errors(out, seq)[40:46, 0]
+    clean = _errors(RUN(params, _inputs(seq, seq.z, seq.radar_cov), init), seq)[40:46, 0]
+    assert err.max() < clean.max() + 0.05, (err, clean)
 
 
 def test_make_params_refuses_bad_robust_settings():

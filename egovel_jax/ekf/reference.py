@@ -304,7 +304,9 @@ class _ReferenceFilter:
         self.nis_avg[i] = (1 - g) * self.nis_avg[i] + g * min(e_i, cap)
         self.lam[i] = (1 - beta) * self.lam[i] + beta * lam_hat
         u = y[i] / math.sqrt(S[i, i])
-        self.lag_avg[i] = (1 - g) * self.lag_avg[i] + g * min(max(u * self.last_u[i], -cap), cap)
+        c = p["robust_threshold"]  # only inlying pairs of innovations say the state is off
+        product = u * self.last_u[i] if u**2 <= c and self.last_u[i] ** 2 <= c else 0.0
+        self.lag_avg[i] = (1 - g) * self.lag_avg[i] + g * min(max(product, -cap), cap)
         self.last_u[i] = u
         if self.healthy[i]:
             self.off_avg[i], self.offset[i], self.episode[i] = self.nis_avg[i], y[i], 0.0

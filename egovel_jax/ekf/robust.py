@@ -103,7 +103,9 @@ class SourceState(NamedTuple):
             `health_warmup` of them: a filter started from the data first has to converge).
         lag_average: (3,) c_i, the health-rate average of u_i,t u_i,t-1, the lag-1 products
             of the normalised innovations u_i = y_i / sqrt(S_ii) (0 for white innovations,
-            about e_i for an offset that persists), each product capped at `health_nis_cap`.
+            about e_i for an offset that persists), each product capped at `health_nis_cap`,
+            and 0 where either innovation is beyond the Huber point (u^2 > c: the source's
+            outliers and failures are not the state's offset).
         last_normalised: (3,) u_i of the last used frame.
     """
 
@@ -194,9 +196,13 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
     # made m large is what the first updates take out.
     m = jnp.where(~trusted & healthy, jnp.minimum(m, params.health_on), m)
     u = y / jnp.sqrt(s_diag)
-    lag = (1.0 - gamma) * source.lag_average + gamma * jnp.clip(
-        u * source.last_normalised, -cap, cap
+    # Only inlying innovations (both within the Huber point) say the state is off: a burst or
+    # a failure of the source persists too, and fading P for it made the filter follow it.
+    inlying = (u * u <= params.robust_threshold) & (
+        source.last_normalised**2 <= params.robust_threshold
     )
+    product = jnp.where(inlying, u * source.last_normalised, 0.0)
+    lag = (1.0 - gamma) * source.lag_average + gamma * jnp.clip(product, -cap, cap)
     new = SourceState(
         noise_scale=lam,
         nis_average=m,
