@@ -39,6 +39,8 @@ CORRELATED_NOISE_MODES = ("network", "both", "off")
 #: `FuseConfig.imu_noise`: the white densities from the preset raised to the stream's floor, or
 #: the preset alone.
 IMU_NOISE_MODES = ("data", "preset")
+#: `FuseConfig.init`: the filter's start from the ground truth or from the data.
+INIT_MODES = ("groundtruth", "data")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,24 +82,17 @@ class FuseConfig:
     correlated_noise: str = "network"
 
     def __post_init__(self):
-        if self.update not in ekf.UPDATES:
-            raise ValueError(
-                f"FuseConfig.update: expected one of {ekf.UPDATES}, found {self.update!r}"
-            )
-        if self.init not in ("groundtruth", "data"):
-            raise ValueError(
-                f"FuseConfig.init: expected 'groundtruth' or 'data', found {self.init!r}"
-            )
+        choices = {
+            "update": ekf.UPDATES,
+            "init": INIT_MODES,
+            "correlated_noise": CORRELATED_NOISE_MODES,
+            "imu_noise": IMU_NOISE_MODES,
+        }
+        for name, allowed in choices.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"FuseConfig.{name}: expected one of {allowed}, found {value!r}")
         imu_preset(self.imu)  # raises on an unknown name, listing the known ones
-        if self.correlated_noise not in CORRELATED_NOISE_MODES:
-            raise ValueError(
-                f"FuseConfig.correlated_noise: expected one of {CORRELATED_NOISE_MODES}, "
-                f"found {self.correlated_noise!r}"
-            )
-        if self.imu_noise not in IMU_NOISE_MODES:
-            raise ValueError(
-                f"FuseConfig.imu_noise: expected one of {IMU_NOISE_MODES}, found {self.imu_noise!r}"
-            )
         for name in ("fixed_sigma", "network_cov_scale"):
             v = getattr(self, name)
             if v is not None and not v > 0:

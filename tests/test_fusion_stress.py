@@ -59,8 +59,6 @@ def test_the_case_that_overflowed_p_ends_finite():
     row = fusion_stress.run_case(2)
     assert row["finite"], row
     bound = np.asarray(row["bound"])
-    for name in fusion_stress.FUSED:  # the verdict is the bound's
-        assert row["within"] == all(
-            np.all(np.asarray(row[n]) <= bound) for n in fusion_stress.FUSED
-        )
-        assert np.all(np.isfinite(row[name]))
+    maes = [np.asarray(row[name]) for name in fusion_stress.FUSED]
+    assert row["within"] == all(np.all(mae <= bound) for mae in maes)  # the bound's verdict
+    assert all(np.all(np.isfinite(mae)) for mae in maes)
