@@ -144,6 +144,8 @@ def _nees(est: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> np.ndarray:
 def _filter_report(out: ekf.FilterOutputs, params: FilterParams) -> dict:
     """How the filter treated a method's source (reported in fuse.json)."""
     healthy = np.asarray(out.radar_source.healthy)
+    stepped = np.asarray(out.radar_source.stepped).reshape(-1, 3)
+    onsets = stepped & ~np.concatenate([np.zeros((1, 3), bool), stepped[:-1]], axis=0)
     return {
         "frames_applied": int(np.asarray(out.radar_applied).sum()),
         "frames_rejected": int(np.asarray(out.radar_rejected).sum()),
@@ -152,6 +154,8 @@ def _filter_report(out: ekf.FilterOutputs, params: FilterParams) -> dict:
         "axis_distrusted_fraction": [float(x) for x in 1.0 - healthy.mean(axis=0)]
         if healthy.size
         else [0.0, 0.0, 0.0],
+        # distrust episodes that began with a step of the source (`ekf.robust.step_test`)
+        "source_steps": [int(x) for x in onsets.sum(axis=0)],
         "noise_scale_final": [float(x) for x in np.asarray(out.final.source.noise_scale)],
         "noise_scale_bounds": [float(params.noise_scale_min), float(params.noise_scale_max)],
         "mean_nis": float(np.asarray(out.radar_nis)[np.asarray(out.radar_applied)].mean())

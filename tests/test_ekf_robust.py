@@ -7,6 +7,8 @@ filter then does no worse than dead reckoning, a source that recovers is trusted
 gradient stays finite.
 """
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,7 +53,8 @@ def _errors(out, seq):
 
 
 def test_robust_filter_matches_the_reference(seq, x64):
-    """Overconfident covariance, an outlier and a burst: every decision and state agree."""
+    """Overconfident covariance, an outlier and a burst: every decision and state agree (the
+    outlier and the burst's first frame are steps, `robust.step_test`)."""
     z = seq.z.copy()
     z[15, 0] += 4.0  # one gross outlier
     z[40:46] += np.array([3.0, -2.0, 1.0])  # a burst: the source is switched off, then back on
@@ -78,6 +81,8 @@ def test_robust_filter_matches_the_reference(seq, x64):
     # The scenario exercises every rule: the outlier is down-weighted, the burst switches the
     # source off and it comes back, and the noise scale grows above 1.
     assert ref.radar_robust_weight[15, 0] > 10
+    assert ref.radar_source.stepped[15, 0] and ref.radar_source.stepped[40].all()  # step test
+    np.testing.assert_array_equal(np.asarray(out.radar_source.stepped), ref.radar_source.stepped)
     assert ref.radar_rejected[40:50].sum() >= 3 and ref.radar_applied[90:].all()
     assert ref.radar_source.healthy[90:].all()  # back (overconfident: slowly)
     assert ref.radar_source.noise_scale[30].min() > 4
@@ -98,10 +103,12 @@ def test_overconfident_source_is_scaled_towards_its_true_noise(seq):
 
 def test_far_off_source_is_distrusted_and_dead_reckoning_is_kept(seq):
     """A source 3 m/s off in x with sigma 0.05: grossly off, so no frame of it is used and the
-    fused estimate is the IMU alone's (started from the truth: no warm-up, as fusion does)."""
+    fused estimate is the IMU alone's (started from the truth: no warm-up, as fusion does).
+    The health rules alone (no step test): a failure that sets in gradually, or is there from
+    the first frame, is seen this way."""
     z = seq.z + np.array([3.0, 0.0, 0.0])
     z[:3] = seq.z[:3]  # the first frames are right, then the source fails
-    params, init = _robust(health_warmup=0.0), _init(seq)
+    params, init = _robust(health_warmup=0.0, step_threshold=math.inf), _init(seq)
     inputs = _inputs(seq, z, seq.radar_cov)
     out = RUN(params, inputs, init)
     imu_only = RUN(params, inputs._replace(radar_valid=jnp.zeros_like(inputs.radar_valid)), init)
@@ -249,8 +256,8 @@ def test_a_frame_grossly_off_in_x_barely_moves_z(seq):
     without = inputs._replace(radar_valid=inputs.radar_valid.at[k].set(False))
     reference = RUN(_robust(), without, init)
     moved = {}
-    for kappa in (0.0, 0.5):
-        out = RUN(_robust(robust_coupling=kappa), inputs, init)
+    for kappa in (0.0, 0.5):  # the coupling alone: the step test would reject the frame
+        out = RUN(_robust(robust_coupling=kappa, step_threshold=math.inf), inputs, init)
         moved[kappa] = float(out.radar_velocity[k, 2] - reference.radar_velocity[k, 2])
     assert moved[0.0] > 0.01, moved  # uncoupled, the z error is applied as a 3-sigma frame
     assert abs(moved[0.5]) < 0.2 * moved[0.0], moved
@@ -279,7 +286,8 @@ def test_no_fading_while_the_source_is_unused(seq):
     factor every frame (it grew x5 a frame and lost positive definiteness in float32)."""
     z = seq.z.copy()
     z[30:] += np.array([6.0, -4.0, 0.1])
-    params, init = _robust(health_warmup=0.0), _init(seq)
+    # the health rules' gross episode (a step would leave z in use, test below)
+    params, init = _robust(health_warmup=0.0, step_threshold=math.inf), _init(seq)
     inputs = _inputs(seq, z, seq.radar_cov)
     out = RUN(params, inputs, init)
     assert np.asarray(out.radar_rejected)[32:].all()
@@ -299,3 +307,73 @@ def test_fading_factors_are_one_on_unusable_axes():
     np.testing.assert_array_equal(fading_factors(params, gross), np.ones(3))
     distrusted = source._replace(healthy=jnp.array([False, True, True]))
     np.testing.assert_allclose(fading_factors(params, distrusted), [1.0, 3.5, 3.5], rtol=1e-6)
+
+
+def _source(**fields):
+    base = ekf.robust.initial_source_state(jnp.float64)._replace(frames=jnp.asarray(5.0))
+    return base._replace(**{k: jnp.asarray(v, jnp.float64) for k, v in fields.items()})
+
+
+def test_step_test_against_its_definition(x64):
+    """d = y - r, D = 2 lambda R + max(0, HPH - HPH_last): a step is d^2 > T D moving away
+    from the state (e > c, |y| >= |r|), a step back is d^2 > c D towards it (|y| < |r|)."""
+    params = _robust(jnp.float64)
+    T, c = ekf.ROBUST_DEFAULTS["step_threshold"], ekf.ROBUST_DEFAULTS["robust_threshold"]
+    r_diag, hph = np.array([0.01, 0.01, 0.01]), np.array([0.02, 0.02, 0.02])
+    source = _source(
+        residual=[0.0, 0.0, 2.0], residual_variance=[0.01, 0.03, 0.01], noise_scale=[1.0, 2.0, 1.0]
+    )
+    D = 2.0 * np.array([1.0, 2.0, 1.0]) * r_diag + np.maximum(hph - [0.01, 0.03, 0.01], 0.0)
+    for y in ([1.0, 1.0, 0.0], [0.5, 0.6, 1.5], [0.1, 0.0, 3.0], [0.3, 0.25, 1.7]):
+        y = np.asarray(y)
+        d = y - np.array([0.0, 0.0, 2.0])
+        e = y * y / (hph + r_diag)
+        step, back = ekf.robust.step_test(
+            params, source, jnp.asarray(y), jnp.asarray(e), jnp.asarray(r_diag), jnp.asarray(hph)
+        )
+        towards = y * y < [0.0, 0.0, 4.0]
+        np.testing.assert_array_equal(step, (d * d > T * D) & (e > c) & ~towards)
+        np.testing.assert_array_equal(back, (d * d > c * D) & towards)
+    # before the first used frame there is no residual to compare with
+    first = source._replace(frames=jnp.asarray(0.0))
+    step, back = ekf.robust.step_test(
+        params, first, jnp.ones(3) * 9.0, jnp.ones(3) * 1e4, jnp.asarray(r_diag), jnp.asarray(hph)
+    )
+    assert not np.asarray(step).any() and not np.asarray(back).any()
+
+
+def test_a_burst_in_the_warm_up_is_stepped_over(seq):
+    """Eight frames 3 / -2 / 1 m/s off from the fourth frame on, while the health rules are
+    still in their warm-up (they only down-weight then): the step test distrusts the source
+    at the burst's first frame, holds the noise scale, and trusts it again at the step back,
+    so the filter does not follow the burst. Without it the noise scale absorbs the burst
+    (x20 a frame) and the filter follows it by metres per second."""
+    z = seq.z.copy()
+    z[3:11] += np.array([3.0, -2.0, 1.0])
+    inputs, init = _inputs(seq, z, seq.radar_cov), _init(seq)
+    out = RUN(_robust(), inputs, init)
+    source = out.radar_source
+    assert np.asarray(source.stepped)[3].any() and np.asarray(out.radar_rejected)[3:11].all()
+    assert np.asarray(out.radar_applied)[11:].mean() > 0.95
+    np.testing.assert_allclose(source.noise_scale[10], source.noise_scale[2], rtol=1e-6)
+    assert _errors(out, seq)[3:].max() < 0.2
+    plain = RUN(_robust(step_threshold=math.inf), inputs, init)
+    assert _errors(plain, seq)[3:].max() > 1.0  # what the step test prevents (checked)
+
+
+def test_a_step_in_one_axis_leaves_the_others_in_use(seq):
+    """The source steps 3 m/s off in x alone and stays there: x is distrusted from the step's
+    frame on, and since the step is the source's (y and z did not move), y and z stay in use
+    (a failure seen by the health rules alone is grossly off and stops all three, above)."""
+    z = seq.z + np.array([3.0, 0.0, 0.0])
+    z[:3] = seq.z[:3]
+    params, init = _robust(health_warmup=0.0), _init(seq)
+    inputs = _inputs(seq, z, seq.radar_cov)
+    out = RUN(params, inputs, init)
+    source = out.radar_source
+    assert not np.asarray(source.healthy)[3:, 0].any() and np.asarray(source.stepped)[3:, 0].all()
+    assert not np.asarray(source.gross)[3:].any() and np.asarray(out.radar_applied)[3:].all()
+    imu_only = RUN(params, inputs._replace(radar_valid=jnp.zeros_like(inputs.radar_valid)), init)
+    fused, imu = _errors(out, seq).mean(0), _errors(imu_only, seq).mean(0)
+    assert np.all(fused <= 1.1 * imu + 0.02), (fused, imu)
+    assert np.all(fused[1:] < 0.05), fused  # y and z as good as an honest source makes them

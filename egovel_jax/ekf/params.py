@@ -62,6 +62,11 @@ class FilterParams(NamedTuple):
             axis (`egovel_jax.ekf.robust.fading_factors`): H_i P H_i^T is scaled by
             alpha_i = min(1 + gain max(0, c_i - onset), max), c_i the average of the lag-1
             products of the axis's normalised innovations (fading_max = 1: off).
+        step_threshold: () T of the step test (`egovel_jax.ekf.robust.update_source`): an
+            axis whose change since the last used frame, less the change the IMU predicts,
+            exceeds T times its variance, while its innovation is beyond the Huber point, is a
+            step of the source (a failure or a burst): distrusted at once, even in the
+            warm-up, without moving the noise scale (inf: off).
     """
 
     gyro_noise_density: Array
@@ -88,6 +93,7 @@ class FilterParams(NamedTuple):
     fading_onset: Array
     fading_gain: Array
     fading_max: Array
+    step_threshold: Array
 
 
 def _vec3(name, x, dtype):
@@ -189,6 +195,7 @@ def make_params(
     fading_onset=0.5,
     fading_gain=1.0,
     fading_max=1.0,
+    step_threshold=math.inf,
     dtype=None,
 ) -> FilterParams:
     """Build `FilterParams`, broadcasting scalars (defaults: a 3DM-GX5-25 IMU, docs/design.md §9).
@@ -210,6 +217,7 @@ def make_params(
         noise_scale_bounds: (min, max) of the noise scale lambda.
         fading_onset, fading_gain, fading_max: see `FilterParams` (the default max 1: no
             fading, the paper's filter).
+        step_threshold: see `FilterParams` (the default inf: no step test).
         dtype: float dtype (default: JAX's default float).
 
     Raises:
@@ -257,4 +265,5 @@ def make_params(
         fading_onset=scalar("fading_onset", fading_onset),
         fading_gain=scalar("fading_gain", fading_gain),
         fading_max=scalar("fading_max", fading_max),
+        step_threshold=positive("step_threshold", step_threshold),
     )

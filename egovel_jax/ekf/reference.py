@@ -212,6 +212,9 @@ class _ReferenceFilter:
             self.settled,
             self.lag_avg,
             self.last_u,
+            self.residual,
+            self.residual_var,
+            self.stepped,
         ) = (np.array(x, dtype=bool if np.asarray(x).dtype == bool else f) for x in src)
         self.used = float(frames)
         self.src_trace = []
@@ -232,7 +235,7 @@ class _ReferenceFilter:
     def source_now(self) -> SourceState:
         arrays = (self.lam, self.nis_avg, self.healthy, self.offset, self.off_avg)
         arrays += (np.asarray(self.used, np.float64), self.gross, self.episode, self.settled)
-        arrays += (self.lag_avg, self.last_u)
+        arrays += (self.lag_avg, self.last_u, self.residual, self.residual_var, self.stepped)
         return SourceState(*(a.copy() for a in arrays))
 
     def nav_state(self):
@@ -293,7 +296,19 @@ class _ReferenceFilter:
         D = np.diag(np.sqrt(self.lam))
         return R_nom, D @ R_nom @ D
 
-    def adapt_axis(self, i, y, S, HPH, R_nom):
+    def is_step(self, i, y, S, HPH, R_nom):
+        """The step test of axis i, (away, back): the frame's change less the IMU's."""
+        p = self.p
+        d = y[i] - self.residual[i]
+        D = 2.0 * self.lam[i] * R_nom[i, i] + max(HPH[i, i] - self.residual_var[i], 0.0)
+        if self.used < 1:
+            return False, False
+        c = p["robust_threshold"]
+        towards = y[i] ** 2 < self.residual[i] ** 2
+        away = d * d > p["step_threshold"] * D and y[i] ** 2 / S[i, i] > c and not towards
+        return away, d * d > c * D and towards
+
+    def adapt_axis(self, i, y, S, HPH, R_nom, steps, any_step):
         """Axis i's covariance matching for the noise scale, its health average with hysteresis
         and failure offset; returns its Huber weight."""
         p = self.p
@@ -302,7 +317,10 @@ class _ReferenceFilter:
         lam_hat = (y[i] ** 2 - HPH[i, i]) / R_nom[i, i]
         lam_hat = min(max(lam_hat, p["noise_scale_min"]), p["noise_scale_max"])
         self.nis_avg[i] = (1 - g) * self.nis_avg[i] + g * min(e_i, cap)
-        self.lam[i] = (1 - beta) * self.lam[i] + beta * lam_hat
+        step, returned = steps
+        was_stepped = bool(self.stepped[i]) and not self.healthy[i]
+        if not (any_step or was_stepped):  # a step says nothing about the source's noise
+            self.lam[i] = (1 - beta) * self.lam[i] + beta * lam_hat
         u = y[i] / math.sqrt(S[i, i])
         c = p["robust_threshold"]  # only inlying pairs of innovations say the state is off
         product = u * self.last_u[i] if u**2 <= c and self.last_u[i] ** 2 <= c else 0.0
@@ -311,13 +329,16 @@ class _ReferenceFilter:
         if self.healthy[i]:
             self.off_avg[i], self.offset[i], self.episode[i] = self.nis_avg[i], y[i], 0.0
             warm = self.used + 1 > p["health_warmup"]
-            self.healthy[i] = self.nis_avg[i] <= p["health_off"] or not warm
+            self.healthy[i] = (self.nis_avg[i] <= p["health_off"] or not warm) and not step
         else:
-            self.judge_distrusted_axis(i, y, S)
+            # an episode begun by a step ends with a step back to a consistent frame
+            back = was_stepped and returned and e_i <= p["robust_threshold"]
+            self.judge_distrusted_axis(i, y, S, back, step)
+        self.stepped[i] = not self.healthy[i] and (step or was_stepped)
         return max(1.0, e_i / p["robust_threshold"])
 
-    def judge_distrusted_axis(self, i, y, S):
-        """The hysteresis of an axis that is not trusted: is it trusted again?"""
+    def judge_distrusted_axis(self, i, y, S, back, step):
+        """The hysteresis of an axis that is not trusted: is it trusted again (or `back`)?"""
         p, nis_avg = self.p, self.nis_avg
         g, cap = p["health_rate"], p["health_nis_cap"]
         e_o = (y[i] - self.offset[i]) ** 2 / S[i, i]
@@ -330,14 +351,16 @@ class _ReferenceFilter:
         away = self.off_avg[i] > nis_avg[i]
         clearly = self.off_avg[i] > p["health_off"] and self.off_avg[i] > 1.5 * nis_avg[i]
         self.healthy[i] = (nis_avg[i] < p["health_on"] and (away or self.settled[i])) or clearly
+        self.healthy[i] = (self.healthy[i] or back) and not step
         if self.healthy[i]:  # trust returns: the average restarts at most at health_on
             nis_avg[i] = min(nis_avg[i], p["health_on"])
 
     def robust(self, y, S, HPH, R_nom, Rk):
         """The robust rules on a valid, ungated frame: (Rk, S, usable axes, Huber weights)."""
         weight = np.ones(3, np.float64)
+        steps = [self.is_step(i, y, S, HPH, R_nom) for i in range(3)]
         for i in range(3):
-            weight[i] = self.adapt_axis(i, y, S, HPH, R_nom)
+            weight[i] = self.adapt_axis(i, y, S, HPH, R_nom, steps[i], any(a for a, _ in steps))
         # A frame grossly off in one axis is suspect in all: w_i' = max(w_i, max_j w_j^kappa).
         largest = max(weight) ** float(self.p["robust_coupling"])
         for i in range(3):
@@ -346,7 +369,8 @@ class _ReferenceFilter:
         # health_off in this episode; latched until the axis is trusted again).
         for i in range(3):
             big = self.offset[i] ** 2 / S[i, i] > self.p["health_off"]
-            self.gross[i] = (not self.healthy[i]) and (bool(self.gross[i]) or big)
+            off = not (self.healthy[i] or self.stepped[i])  # a stepped axis is not gross
+            self.gross[i] = off and (bool(self.gross[i]) or big)
             if self.healthy[i]:
                 self.episode[i], self.settled[i] = 0.0, False
         usable = [bool(self.healthy[i]) and not np.any(self.gross) for i in range(3)]
@@ -417,7 +441,6 @@ class _ReferenceFilter:
         if applied:
             r["loglik"][j] = self.correct(z, y, Rk, S, prior, measure)
         r["rejected"][j], r["weight"][j] = use and not any(usable), weight
-        self.src_trace.append(self.source_now())
         r["predicted"][j], r["innovation"][j], r["innovation_cov"][j] = zhat, y, S
         r["measurement_cov"][j] = Rk
         r["nis"][j], r["applied"][j], r["gated"][j], r["invalid"][j] = (
@@ -427,6 +450,10 @@ class _ReferenceFilter:
             not valid,
         )
         self.record_radar(j, gyro_r)
+        if use:  # the step test of the next frame compares with this frame's residual
+            self.residual = z - r["velocity"][j]
+            self.residual_var = np.diag(r["velocity_cov"][j]).copy()
+        self.src_trace.append(self.source_now())
 
     def record_radar(self, j, gyro_r):
         """The post-update state of frame j and the velocity it implies, with its covariance."""

@@ -11,6 +11,8 @@ or failing for a while. Per axis i of the measurement, with e_i = y_i^2 / S_ii:
   stops using an axis that stays inconsistent and uses it again once it has come back
   (`update_source`); while one axis is grossly off, the frame is not used at all
   (`usable_axes`);
+- a step test (`step_test`): a change of the source that the IMU did not see distrusts the
+  axis at once, without moving its noise scale, until the source steps back;
 - a fading memory on P along each trusted axis (`fading_factors`), driven by the lag-1
   products of the axis's normalised innovations: persistent innovations of one sign say the
   state is off, which the noise scale alone would read as a noisier source.
@@ -39,6 +41,8 @@ __all__ = [
     "SourceState",
     "initial_source_state",
     "update_source",
+    "step_test",
+    "with_residual",
     "usable_axes",
     "robust_factors",
     "fading_factors",
@@ -47,6 +51,13 @@ __all__ = [
 
 #: chi2.ppf(0.99, 1): above it the robust update inflates an axis's variance.
 ROBUST_THRESHOLD = 6.6348966010212145
+
+#: A frame's change beyond 50 times its variance (7 sigma), with an innovation beyond the
+#: Huber point, is a step of the source (`step_test`). Not the 99.9 % point of chi2(1), 10.8:
+#: the variance comes from the noise scale, which for an overconfident source is often a
+#: fifth of the truth while it is being learned (a running mean of chi2(1) terms); at 10.8
+#: that made every tenth frame a step, and a step holds the scale where it is.
+STEP_THRESHOLD = 50.0
 
 #: `make_params` settings of the robust fusion. No hard gate: a hard gate that rejects good
 #: frames once the state has drifted never lets the filter recover; the per-axis Huber
@@ -72,6 +83,7 @@ ROBUST_DEFAULTS = {
     "fading_onset": 0.5,
     "fading_gain": 1.0,
     "fading_max": 10.0,
+    "step_threshold": STEP_THRESHOLD,
 }
 
 
@@ -107,6 +119,10 @@ class SourceState(NamedTuple):
             and 0 where either innovation is beyond the Huber point (u^2 > c: the source's
             outliers and failures are not the state's offset).
         last_normalised: (3,) u_i of the last used frame.
+        residual: (3,) m/s, z - h(x^+) of the last used frame (its innovation if it was not
+            applied): the step test compares the next frame's innovation with it.
+        residual_variance: (3,) diag(H P^+ H^T) of that frame.
+        stepped: (3,) bool, the axis is distrusted and its episode began with a step.
     """
 
     noise_scale: Array
@@ -120,6 +136,9 @@ class SourceState(NamedTuple):
     settled: Array
     lag_average: Array
     last_normalised: Array
+    residual: Array
+    residual_variance: Array
+    stepped: Array
 
 
 def initial_source_state(dtype=None) -> SourceState:
@@ -138,6 +157,9 @@ def initial_source_state(dtype=None) -> SourceState:
         settled=jnp.zeros((3,), bool),
         lag_average=jnp.zeros((3,), dtype),
         last_normalised=jnp.zeros((3,), dtype),
+        residual=jnp.zeros((3,), dtype),
+        residual_variance=jnp.zeros((3,), dtype),
+        stepped=jnp.zeros((3,), bool),
     )
 
 
@@ -171,7 +193,11 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
     lam_hat = jnp.clip(lam_hat, params.noise_scale_min, params.noise_scale_max)
     beta = params.noise_adapt_rate
     trusted = source.healthy
-    lam = (1.0 - beta) * source.noise_scale + beta * lam_hat
+    step, returned = step_test(params, source, y, e, r_diag, hph_diag)
+    # A step says nothing about the source's noise: lambda keeps its value on a frame with a
+    # step in any axis and on an axis while its episode that began with one lasts.
+    hold = jnp.any(step) | step | (source.stepped & ~trusted)
+    lam = jnp.where(hold, source.noise_scale, (1.0 - beta) * source.noise_scale + beta * lam_hat)
     gamma, cap = params.health_rate, params.health_nis_cap
     m = (1.0 - gamma) * source.nis_average + gamma * jnp.minimum(e, cap)
     dy = y - source.offset
@@ -190,8 +216,12 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
     # while the axis was not used, which only using it again can take out.
     left = (m_o > params.health_off) & (m_o > 1.5 * m)
     back = ((m < params.health_on) & ((m_o > m) | settled)) | left
-    healthy = jnp.where(trusted, (m <= params.health_off) | ~warm, back)
-    gross = ~healthy & (source.gross | (offset * offset / s_diag > params.health_off))
+    # An episode that began with a step ends with a step back to a frame consistent with the
+    # state dead-reckoned since (or by the rules above).
+    back = back | (source.stepped & returned & (e <= params.robust_threshold))
+    healthy = jnp.where(trusted, (m <= params.health_off) | ~warm, back) & ~step
+    stepped = ~healthy & (step | (source.stepped & ~trusted))
+    gross = ~healthy & ~stepped & (source.gross | (offset * offset / s_diag > params.health_off))
     # Trust that returns restarts the health average at most at `health_on`: the drift that
     # made m large is what the first updates take out.
     m = jnp.where(~trusted & healthy, jnp.minimum(m, params.health_on), m)
@@ -215,8 +245,51 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
         settled=settled & ~healthy,
         lag_average=lag,
         last_normalised=u,
+        residual=source.residual,  # set after the update (`with_residual`)
+        residual_variance=source.residual_variance,
+        stepped=stepped,
     )
     return jax.tree_util.tree_map(lambda n, o: jnp.where(use, n, o), new, source)
+
+
+def step_test(params, source: SourceState, y, e, r_diag, hph_diag):
+    """(step, back), (3,) bool each: axis i of the frame is a step of the source away from the
+    state, or one back towards it.
+
+    With r the last used frame's residual z - h(x^+) (`SourceState.residual`), d = y - r =
+    (z_k - z_k-1) - (h(x_k^-) - h(x_k-1^+)) is the source's change less the change the IMU
+    propagated. For a source whose errors are white with variance lambda R (its noise scale)
+    and a consistent P,
+
+        E[d_i^2] <= D_i = 2 lambda_i R_ii + max(0, (H P^- H^T)_ii - (H P^+ H^T)_ii,last),
+
+    whatever the state's own error: the test reads changes, so it works before the filter
+    has converged and after it has drifted, where the innovation test cannot tell a failing
+    source from a state that is off. A step is d_i^2 > T D_i with T = `step_threshold`
+    that moves away from the state: the innovation is beyond the Huber point (e_i > c) and
+    larger than r_i. A jump towards the state (|y_i| < |r_i|) beyond the Huber point,
+    d_i^2 > c D_i, is a step back, the end of a failure that began with a step (`update_source`
+    also wants that frame consistent with the state, e_i <= c): a lower bar than a step's,
+    since the source's return after a dropout is seen against the dead reckoning's growth.
+    The platform cannot accelerate by metres per second within a frame period without the
+    IMU seeing it, so a step is the source's (docs/fusion.md, "The step test").
+    """
+    d = y - source.residual
+    grown = jnp.maximum(hph_diag - source.residual_variance, 0.0)
+    D = 2.0 * source.noise_scale * r_diag + grown
+    first = source.frames < 1.0
+    away = (d * d > params.step_threshold * D) & (e > params.robust_threshold)
+    back = d * d > params.robust_threshold * D
+    towards = y * y < source.residual**2
+    return away & ~towards & ~first, back & towards & ~first
+
+
+def with_residual(source: SourceState, residual, residual_variance, use) -> SourceState:
+    """`source` with the frame's post-update residual and its variance, if it was used."""
+    return source._replace(
+        residual=jnp.where(use, residual, source.residual),
+        residual_variance=jnp.where(use, residual_variance, source.residual_variance),
+    )
 
 
 def usable_axes(source: SourceState):

@@ -57,6 +57,7 @@ from egovel_jax.ekf.robust import (
     robust_factors,
     update_source,
     usable_axes,
+    with_residual,
 )
 
 __all__ = [
@@ -299,6 +300,8 @@ def radar_update(
     nis_r = jnp.sum(y * _mv(S_inv, y))
     log_lik = -0.5 * (nis_r + logdet + 3.0 * math.log(2.0 * math.pi))
     velocity, H_post = measurement_and_jacobian(params, state_new, gyro)
+    velocity_cov = _sym(_mm(_mm(H_post, P_new), _t(H_post)))
+    source_new = with_residual(source_new, z - velocity, jnp.diagonal(velocity_cov), use)
     info = UpdateInfo(
         predicted=prior.predicted,
         innovation=y,
@@ -311,7 +314,7 @@ def radar_update(
         rejected=use & ~applied,
         log_likelihood=jnp.where(applied, log_lik, jnp.zeros_like(log_lik)),
         velocity=velocity,
-        velocity_cov=_sym(_mm(_mm(H_post, P_new), _t(H_post))),
+        velocity_cov=velocity_cov,
         robust_weight=weight,
         source=source_new,
     )
