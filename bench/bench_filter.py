@@ -9,16 +9,17 @@ Workload: `duration` s of 200 Hz IMU and 5 Hz radar (`bench._filter_data`), floa
 float64 for the NumPy baselines (what they would use). Figures, each from the same run:
 
 - `jax`: IMU steps/s of `ekf.jit_filter()` on one sequence (12,000 propagation steps and 300
-  updates for 60 s; timed interleaved with the gradient below), and of
+  updates for 60 s; timed interleaved with the gradient below, and `alone`: call after call,
+  as a loop over sequences runs it), and of
   `jit_filter(vmap(run_filter))` over 8 and 64 sequences (steps of all sequences per second;
   `scaling` is that over the single-sequence rate);
 - `realistic`: the same `run_filter` on a recorded-looking schedule of the same duration
   (`make_realistic_streams`: 20 us IMU and 1 ms radar stamp jitter, IMU 2 s before the first
   and 3 s after the last radar frame, a 1 s radar dropout; lead, trail and dropout shrink in
   proportion below 12 s), timed interleaved with the clean one, with its schedule's J
-  intervals x K slots and padding ratio J K / (M + N); `unchunked` is the same sequence with
-  one interval per radar frame, all padded to the longest (`steps_per_interval`, the schedule
-  before chunks), timed back to back;
+  intervals x K slots and padding ratio J K / (M + N), and `alone` as above; `unchunked` is
+  the same sequence with one interval per radar frame, all padded to the longest
+  (`steps_per_interval`, the schedule before chunks), timed back to back;
 - `numpy_reference`: `egovel_jax.ekf.reference.run_filter_reference`, the straightforward per-step
   NumPy implementation of the same equations (dense 12x12 Phi, `np.linalg.inv`);
 - `filterpy`: filterpy's `ExtendedKalmanFilter` driven with the same model: its `predict` with
@@ -590,9 +591,15 @@ def run(
         _, grad, g_before = _gradient_calls(params, inputs, init, streams, before, updates, calls)
     t = _time_calls(calls, repeats, block)
     jax_rate = t["run_filter"].rate(steps)
+    # The filter alone, call after call (what a loop over sequences sees): in the rounds above
+    # the gradient's working set passes through the caches between two calls of it.
+    alone = {k: _timing.time_call(calls[k], repeats=repeats, block=block) for k in calls}
 
     result = _baseline_figures(inputs, duration, steps, frames, t, out, ref, t_ref, t_fp, v_fp)
     result["realistic"] = _realistic_figures(duration, real, t["realistic"], jax_rate)
+    for entry, key, n in ((result["jax"]["single"], "run_filter", steps),
+                          (result["realistic"], "realistic", real.steps)):  # fmt: skip
+        entry["alone"] = {"timing": alone[key], "imu_steps_per_s": alone[key].rate(n)}
     if gradient:
         result["gradient"] = _gradient_figures(t, grad, g_before)
         if updates:

@@ -133,25 +133,41 @@ def _grad_ratios(r) -> tuple[float | None, str]:
     return g["gradient_over_forward"], f" (medians; fastest calls x{fastest:.1f})"
 
 
+def _throughput(entry: dict) -> tuple[float, str]:
+    """(steps/s, cell) of a filter entry: its call-after-call median where it was timed so
+    (`alone`), with the median interleaved with the gradient beside it."""
+    interleaved = entry["imu_steps_per_s"]
+    alone = entry.get("alone")
+    if not alone:
+        return interleaved, f"{_m(interleaved)} steps/s (median)"
+    rate = alone["imu_steps_per_s"]
+    return rate, (
+        f"{_m(rate)} steps/s (median, call after call; interleaved with the gradient "
+        f"{_m(interleaved)})"
+    )
+
+
 def _filter_targets(filt: dict, small: dict) -> list[str]:
     """The filter's rows of the targets table."""
     L = []
-    rate = _get(filt, "jax", "single", "imu_steps_per_s")
-    if rate:
-        best = filt["workload"]["imu_steps"] / filt["jax"]["single"]["timing"]["min_s"]
+    single = _get(filt, "jax", "single")
+    if single:
+        rate, cell = _throughput(single)
+        best = filt["workload"]["imu_steps"] / single["timing"]["min_s"]
         L.append(
-            f"| filter >= 1,000,000 IMU steps/s (one sequence, float32, jit) | {_m(rate)} steps/s "
-            f"(median; fastest call {_m(best)}) | {_ok(rate >= 1e6)} |"
+            f"| filter >= 1,000,000 IMU steps/s (one sequence, float32, jit) | {cell} "
+            f"(fastest call interleaved {_m(best)}) | {_ok(rate >= 1e6)} |"
         )
     real = _get(filt, "realistic")
     if real:
         rw = real["workload"]
+        rate, cell = _throughput(real)
         L.append(
             f"| filter >= 1,000,000 IMU steps/s on a realistic schedule (lead/trail IMU, "
             f"jitter, dropout; J x K = "
             f"{rw['intervals']} x {rw['steps_per_interval']}, padding x{rw['padding_ratio']:.2f}) "
-            f"| {_m(real['imu_steps_per_s'])} steps/s (median; without chunks "
-            f"{_m(real['unchunked']['imu_steps_per_s'])}) | {_ok(real['imu_steps_per_s'] >= 1e6)} |"
+            f"| {cell} (without chunks {_m(real['unchunked']['imu_steps_per_s'])}) "
+            f"| {_ok(rate >= 1e6)} |"
         )
     sp = _get(filt, "jax", "speedup_vs_numpy_reference")
     if sp:
@@ -304,6 +320,13 @@ def _filter_workload(filt: dict) -> list[str]:
     return L
 
 
+def _alone_cell(entry: dict) -> str:
+    alone = entry.get("alone")
+    if not alone:
+        return "-"
+    return f"{_m(alone['imu_steps_per_s'])} steps/s, {_t(alone['timing'])}"
+
+
 def _filter_rows(vm: list) -> list[tuple[str, object]]:
     """(label, cell function of one run's results) of the filter table, top to bottom."""
     rows = [
@@ -320,6 +343,14 @@ def _filter_rows(vm: list) -> list[tuple[str, object]]:
                 f"{_m(r['realistic']['imu_steps_per_s'])} steps/s "
                 f"(x{r['realistic']['over_clean']:.2f} clean), {_t(r['realistic']['timing'])}"
             ),
+        ),
+        (
+            "`run_filter`, one sequence, call after call (`alone`)",
+            lambda r: _alone_cell(r["jax"]["single"]),
+        ),
+        (
+            "`run_filter`, realistic schedule, call after call",
+            lambda r: _alone_cell(r["realistic"]),
         ),
         (
             "the same without chunks (one interval per frame, padded to the longest)",
