@@ -187,7 +187,12 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
       m_i). An axis that came back jumps away from o_i; one that stays off by the same amount
       (or an IMU that slowly drifts) does not. An axis whose m_o exceeds both `health_off`
       and 1.5 m_i is trusted again whatever m_i: it has clearly left its failure offset, and the
-      inconsistency left is the drift of a state that only this axis can correct.
+      inconsistency left is the drift of a state that only this axis can correct;
+    - step (`step_test`): an axis that steps away from the state is distrusted at once, also
+      in the warm-up, and `stepped` while its episode lasts; lambda holds its value on every
+      axis of that frame and on the axis during the episode; the episode also ends with a
+      step back onto a frame within the Huber point (e_i <= c); a stepped axis is never
+      `gross` (the other axes did not step: they stay in use).
     """
     lam_hat = (y * y - hph_diag) / r_diag
     lam_hat = jnp.clip(lam_hat, params.noise_scale_min, params.noise_scale_max)
