@@ -250,13 +250,14 @@ def _run_filters(seq, params: dict, runs: dict, init, cfg: FuseConfig, truth, re
         if name != "imu_only" and (rep["frames_rejected"] or rep["frames_gated"]):
             log.info(
                 "%s %s: of %d frames %d rejected (source distrusted), %d gated; axes distrusted "
-                "%s of the time",
+                "%s of the time; episodes begun by a step of the source %s",
                 seq.name,
                 name,
                 v.shape[0],
                 rep["frames_rejected"],
                 rep["frames_gated"],
                 ", ".join(f"{x:.0%}" for x in rep["axis_distrusted_fraction"]),
+                "/".join(str(n) for n in rep["source_steps"]),
             )
         reports[name] = rep
         estimates[name] = MethodEstimate(v, c, pos, quat, _nees(v, c, truth))

@@ -18,6 +18,7 @@ from test_ekf_trajectory import NOISE, filter_params, radar_readings, simulate
 from egovel_jax import ekf
 from egovel_jax.ekf.reference import run_filter_reference
 from egovel_jax.ekf.robust import DISTRUST_SIGMA, fade_covariance, fading_factors, robust_factors
+from egovel_jax.fusion import _filter_report
 
 STEPS = 88
 DURATION = 20.0
@@ -377,3 +378,4 @@ def test_a_step_in_one_axis_leaves_the_others_in_use(seq):
     fused, imu = _errors(out, seq).mean(0), _errors(imu_only, seq).mean(0)
     assert np.all(fused <= 1.1 * imu + 0.02), (fused, imu)
     assert np.all(fused[1:] < 0.05), fused  # y and z as good as an honest source makes them
+    assert _filter_report(out, params)["source_steps"] == [1, 0, 0]  # as fuse.json reports it
