@@ -383,3 +383,26 @@ def test_check_conventions_cli_writes_and_recovers_the_default(tmp_path, capsys)
     assert read_conventions(tmp_path / "calib" / CONVENTIONS) == RadarConventions()
     assert main(["--seq", SCENE, "--root", str(tmp_path / "nowhere")]) == 2
     assert capsys.readouterr().err.startswith("error: ")
+
+
+def test_an_ambiguous_check_keeps_the_stored_conventions(flipped_az_sequence, monkeypatch):
+    """Sequences share their calib: an ambiguous check (a forward-only ride) does not replace
+    conventions a clear check stored; a clear one does."""
+    from egovel_jax.coloradar.layout import find_calib_dir
+    from egovel_jax.radar import conventions as module
+
+    seq = flipped_az_sequence
+    path = find_calib_dir(seq.path) / CONVENTIONS
+    found = check_conventions(seq, *_target(seq), num_frames=6)
+    other = dataclasses.replace(found, best=RadarConventions(), ambiguous=True)
+    try:
+        write_conventions(path, FLIPS["azimuth"])
+        monkeypatch.setattr(module, "check_conventions", lambda *a, **k: other)
+        _, written = module.check_sequence_conventions(seq.path)
+        assert written is None and read_conventions(path) == FLIPS["azimuth"]
+        clear = dataclasses.replace(other, ambiguous=False)
+        monkeypatch.setattr(module, "check_conventions", lambda *a, **k: clear)
+        _, written = module.check_sequence_conventions(seq.path)
+        assert written == path and read_conventions(path) == RadarConventions()
+    finally:
+        path.unlink(missing_ok=True)

@@ -44,7 +44,7 @@ import jax
 import numpy as np
 
 from ..coloradar import layout
-from ..coloradar.calib import write_conventions
+from ..coloradar.calib import read_conventions, write_conventions
 from ..coloradar.sequence import Sequence
 from ..coloradar.types import IQ_ORDERS, RadarConventions
 from .cube import window
@@ -292,7 +292,8 @@ def check_sequence_conventions(
         root: look for the named sequence under this data root (default: the resolution order
             of docs/design.md §3, real data then simulated).
         num_frames: frames used (spread over those with a target).
-        write: write `calib/cascade/conventions.json` beside the sequence (atomically).
+        write: write `calib/cascade/conventions.json` beside the sequence (atomically); an
+            ambiguous check leaves an existing file with other conventions as it is.
         seed: RANSAC key.
 
     Returns:
@@ -318,6 +319,18 @@ def check_sequence_conventions(
     if not write:
         return check, None
     path = layout.find_calib_dir(s.path) / layout.CONVENTIONS
+    # Sequences of one release share their calib: an ambiguous check (a forward-only ride cannot
+    # tell the azimuth sign) must not replace what a clear one on another sequence found.
+    if check.ambiguous and path.is_file() and read_conventions(path) != check.best:
+        log.warning(
+            "%s: conventions ambiguous, %s kept as it is (%s; this check's best: %s); check a "
+            "sequence with sideways and vertical motion, or delete the file to store this one",
+            s.name,
+            path,
+            read_conventions(path),
+            check.best,
+        )
+        return check, None
     write_conventions(path, check.best)
     log.info("%s: wrote %s", s.name, path)
     return check, path
