@@ -666,6 +666,14 @@ def _kept_sections(path: str | Path) -> list[str]:
 
 
 NOTES = """\
+- **The machine matters to the 1 M target.** The 2026-12-25 filter run is on a new machine of
+  the same class (AMD EPYC, 2 cores): its NumPy reference runs at 8.7 k steps/s against 6.7 k
+  on the machine of the 2026-12-18 run, which measured `run_filter` at 882 k (clean) and 880 k
+  (realistic) steps/s interleaved, with the code before the step test of the robust rules.
+  Here the same figures are 1.28 M and 1.34 M, and 1.19 M and 1.10 M call after call; the
+  spread is wide (IQR about 2 ms of 9-11 ms). The code did not get faster: the step test adds
+  a few elementwise operations to the update. On a machine like the earlier one the target is
+  not met.
 - **The XLA small-loop flag.** XLA:CPU runs each fused kernel of a compiled program as a
   separate task; the filter's inner scan (12,000 steps of a few 12x12 products) and above all
   its reverse-mode pass are dominated by that per-kernel cost, not by arithmetic. With
