@@ -593,7 +593,10 @@ def run(
     jax_rate = t["run_filter"].rate(steps)
     # The filter alone, call after call (what a loop over sequences sees): in the rounds above
     # the gradient's working set passes through the caches between two calls of it.
-    alone = {k: _timing.time_call(calls[k], repeats=repeats, block=block) for k in calls}
+    alone = {
+        k: _timing.time_call(calls[k], repeats=repeats, block=block)
+        for k in ("run_filter", "realistic")
+    }
 
     result = _baseline_figures(inputs, duration, steps, frames, t, out, ref, t_ref, t_fp, v_fp)
     result["realistic"] = _realistic_figures(duration, real, t["realistic"], jax_rate)

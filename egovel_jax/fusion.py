@@ -144,7 +144,7 @@ def _nees(est: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> np.ndarray:
 def _filter_report(out: ekf.FilterOutputs, params: FilterParams) -> dict:
     """How the filter treated a method's source (reported in fuse.json)."""
     healthy = np.asarray(out.radar_source.healthy)
-    stepped = np.asarray(out.radar_source.stepped).reshape(-1, 3)
+    stepped = np.asarray(out.radar_source.stepped)
     onsets = stepped & ~np.concatenate([np.zeros((1, 3), bool), stepped[:-1]], axis=0)
     return {
         "frames_applied": int(np.asarray(out.radar_applied).sum()),

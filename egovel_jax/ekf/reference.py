@@ -298,11 +298,11 @@ class _ReferenceFilter:
 
     def is_step(self, i, y, S, HPH, R_nom):
         """The step test of axis i, (away, back): the frame's change less the IMU's."""
+        if self.used < 1:  # no residual to compare with yet
+            return False, False
         p = self.p
         d = y[i] - self.residual[i]
         D = 2.0 * self.lam[i] * R_nom[i, i] + max(HPH[i, i] - self.residual_var[i], 0.0)
-        if self.used < 1:
-            return False, False
         c = p["robust_threshold"]
         towards = y[i] ** 2 < self.residual[i] ** 2
         away = d * d > p["step_threshold"] * D and y[i] ** 2 / S[i, i] > c and not towards
@@ -350,8 +350,8 @@ class _ReferenceFilter:
             self.settled[i] = self.offset[i] ** 2 / S[i, i] < 1.0
         away = self.off_avg[i] > nis_avg[i]
         clearly = self.off_avg[i] > p["health_off"] and self.off_avg[i] > 1.5 * nis_avg[i]
-        self.healthy[i] = (nis_avg[i] < p["health_on"] and (away or self.settled[i])) or clearly
-        self.healthy[i] = (self.healthy[i] or back) and not step
+        again = (nis_avg[i] < p["health_on"] and (away or self.settled[i])) or clearly
+        self.healthy[i] = (again or back) and not step
         if self.healthy[i]:  # trust returns: the average restarts at most at health_on
             nis_avg[i] = min(nis_avg[i], p["health_on"])
 

@@ -201,7 +201,7 @@ def update_source(params, source: SourceState, y, e, s_diag, r_diag, hph_diag, u
     step, returned = step_test(params, source, y, e, r_diag, hph_diag)
     # A step says nothing about the source's noise: lambda keeps its value on a frame with a
     # step in any axis and on an axis while its episode that began with one lasts.
-    hold = jnp.any(step) | step | (source.stepped & ~trusted)
+    hold = jnp.any(step) | (source.stepped & ~trusted)
     lam = jnp.where(hold, source.noise_scale, (1.0 - beta) * source.noise_scale + beta * lam_hat)
     gamma, cap = params.health_rate, params.health_nis_cap
     m = (1.0 - gamma) * source.nis_average + gamma * jnp.minimum(e, cap)

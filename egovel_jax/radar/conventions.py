@@ -321,13 +321,14 @@ def check_sequence_conventions(
     path = layout.find_calib_dir(s.path) / layout.CONVENTIONS
     # Sequences of one release share their calib: an ambiguous check (a forward-only ride cannot
     # tell the azimuth sign) must not replace what a clear one on another sequence found.
-    if check.ambiguous and path.is_file() and read_conventions(path) != check.best:
+    stored = read_conventions(path) if check.ambiguous and path.is_file() else None
+    if stored is not None and stored != check.best:
         log.warning(
             "%s: conventions ambiguous, %s kept as it is (%s; this check's best: %s); check a "
             "sequence with sideways and vertical motion, or delete the file to store this one",
             s.name,
             path,
-            read_conventions(path),
+            stored,
             check.best,
         )
         return check, None
